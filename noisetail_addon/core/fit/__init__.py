@@ -1,0 +1,1 @@
+"""Fitting the body model to landmarks: Jacobians, per-frame solvers, the noise-aware fit."""
