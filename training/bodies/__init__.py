@@ -1,0 +1,1 @@
+"""Generators of the body models shipped with NoiseTail (see ``anny_to_smpl``)."""
