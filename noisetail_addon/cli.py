@@ -52,11 +52,11 @@ def _body_preview(args) -> int:
         points = [(out.joints[0], (20, 20, 20))]
         if layout is not None:
             points.append((LayoutLandmarks(body, layout).compute(beta).markers[0], MARKER_COLOUR))
-        views = ("front", "side") if i == 0 else ("front",)
+        views = ("front", "back", "side") if i == 0 else ("front",)
         for view in views:
             panels.append(Panel(out.vertices[0], body.faces, [bones], points, view=view))
     write_png(args.output, render_panels(panels, panel_size=args.size))
-    print(f"wrote {args.output}: zero shape (front, side), beta_0 = +{PREVIEW_SHAPE_SIGMA:g}, "
+    print(f"wrote {args.output}: zero shape (front, back, side), beta_0 = +{PREVIEW_SHAPE_SIGMA:g}, "
           f"-{PREVIEW_SHAPE_SIGMA:g} (front); markers: {layout.name if layout else 'none'}")
     return 0
 

@@ -20,6 +20,8 @@ BONE_COLOUR = (30, 60, 200)
 MARKER_COLOUR = (220, 30, 30)
 LIGHT_DIRECTION = np.array([0.3, 0.5, 1.0]) / np.linalg.norm([0.3, 0.5, 1.0])
 AMBIENT = 0.35
+# Depth slack (metres) for drawing points on the surface: markers stand ~1 cm off the skin.
+OCCLUSION_TOLERANCE = 0.03
 # View name -> (image-right axis, image-up axis, towards-viewer axis) as rows of a rotation.
 VIEWS = {
     "front": np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]),
@@ -63,20 +65,27 @@ def render_panels(panels: list[Panel], panel_size: int = 360, margin: float = 0.
             local = (np.asarray(pts).reshape(-1, 3) @ rot.T) - centre
             return np.stack([panel_size / 2 + local[:, 0] * scale, panel_size / 2 - local[:, 1] * scale, local[:, 2]], -1)
 
+        depth = np.full(panel_size * panel_size, -np.inf)
         if panel.vertices is not None and panel.faces is not None:
-            _rasterize(image, to_pixels(panel.vertices), np.asarray(panel.faces), panel.vertices @ rot.T)
+            depth = _rasterize(image, to_pixels(panel.vertices), np.asarray(panel.faces), panel.vertices @ rot.T)
         for starts, ends in panel.segments:
             for a, b in zip(to_pixels(starts), to_pixels(ends)):
                 _draw_line(image, a[:2], b[:2], BONE_COLOUR, width=2)
         for pts, colour in panel.points:
             for p in to_pixels(pts):
-                _draw_disk(image, p[:2], 3, colour)
+                col, row = int(round(p[0])), int(round(p[1]))
+                inside = 0 <= col < panel_size and 0 <= row < panel_size
+                # Points hidden behind the surface (markers on the far side) are not drawn.
+                if inside and p[2] >= depth[row * panel_size + col] - OCCLUSION_TOLERANCE:
+                    _draw_disk(image, p[:2], 3, colour)
         images.append(image)
     return np.concatenate(images, axis=1)
 
 
-def _rasterize(image: np.ndarray, pix: np.ndarray, faces: np.ndarray, view_space: np.ndarray) -> None:
-    """Flat-shaded, z-buffered triangles. Vectorised over (triangle, covered pixel) pairs."""
+def _rasterize(image: np.ndarray, pix: np.ndarray, faces: np.ndarray, view_space: np.ndarray) -> np.ndarray:
+    """Flat-shaded, z-buffered triangles, vectorised over (triangle, covered pixel) pairs.
+
+    Returns the flat depth buffer (towards the viewer is larger; -inf where empty)."""
     height, width = image.shape[:2]
     tri = pix[faces]  # (F, 3, 3): x, y, depth
     edge1 = view_space[faces[:, 1]] - view_space[faces[:, 0]]
@@ -109,6 +118,9 @@ def _rasterize(image: np.ndarray, pix: np.ndarray, faces: np.ndarray, view_space
     shade = AMBIENT + (1 - AMBIENT) * np.clip(normal[tri_id[first]] @ LIGHT_DIRECTION, 0, 1)
     flat = image.reshape(-1, 3)
     flat[pixel[first]] = np.clip(SKIN[None] * shade[:, None], 0, 255).astype(np.uint8)
+    depth_buffer = np.full(height * width, -np.inf)
+    depth_buffer[pixel[first]] = depth[order][first]
+    return depth_buffer
 
 
 def _draw_disk(image: np.ndarray, centre, radius: int, colour) -> None:

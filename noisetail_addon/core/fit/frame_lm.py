@@ -27,7 +27,7 @@ class PoseFitOptions:
     damping_down: float = 3.0
     # A frame is done when an accepted step improves its cost by less than this fraction, or when
     # its damping passes max_damping (no step helps any more).
-    relative_tolerance: float = 1e-9
+    relative_tolerance: float = 1e-6
     max_damping: float = 1e8
 
 
@@ -92,49 +92,56 @@ def fit_poses(landmarks: LayoutLandmarks, targets: np.ndarray, betas=None, rot_l
     jac_fn = LandmarkJacobian(landmarks)
     prior = options.pose_prior_weight
 
-    def evaluate(rot, tr):
-        result = landmarks.compute(betas, rot, tr)
-        diff = (result.landmarks - filled) * w[..., None]
+    per_frame_betas = betas is not None and np.ndim(betas) == 2 and np.shape(betas)[0] == batch
+
+    def evaluate(rows, rot, tr):
+        """Landmarks, weighted residuals, joint angles and cost for the frames ``rows``."""
+        result = landmarks.compute(betas[rows] if per_frame_betas else betas, rot, tr)
+        diff = (result.landmarks - filled[rows]) * w[rows][..., None]
         angles = matrix_to_axis_angle(rot[:, 1:])
         cost = (diff ** 2).sum((1, 2)) + prior ** 2 * (angles ** 2).sum((1, 2))
         return result, diff, angles, cost
 
-    result, diff, angles, cost = evaluate(rot_local, trans)
+    everything = np.arange(batch)
+    cost = evaluate(everything, rot_local, trans)[3]
     damping = np.full(batch, options.initial_damping)
     done = np.zeros(batch, dtype=bool)
     num_params = jac_fn.num_params
+    eye = np.eye(num_params)
     iteration = 0
     for iteration in range(1, options.iterations + 1):
-        jac = jac_fn(result, betas) * w[..., None, None]  # (B, L, 3, P)
-        jac = jac.reshape(batch, 3 * num_landmarks, num_params)
-        residual = diff.reshape(batch, -1)
-        hessian = np.einsum("bri,brj->bij", jac, jac)
-        gradient = np.einsum("bri,br->bi", jac, residual)
+        rows = np.flatnonzero(~done)  # frames still improving: converged ones cost nothing
+        result, diff, angles, _ = evaluate(rows, rot_local[rows], trans[rows])
+        count = len(rows)
+        jac = jac_fn(result, betas[rows] if per_frame_betas else betas) * w[rows][..., None, None]
+        jac = jac.reshape(count, 3 * num_landmarks, num_params)
+        jac_t = np.swapaxes(jac, 1, 2)
+        hessian = np.matmul(jac_t, jac)
+        gradient = np.matmul(jac_t, diff.reshape(count, -1, 1))[..., 0]
         # Prior residual prior * angle_j with d angle_j / d omega_j ~ P_j^T (parent world rotation).
         parent_world = result.body.rotations[:, body.parents[1:]]
-        prior_jac = prior * np.swapaxes(parent_world, -1, -2)  # (B, J-1, 3, 3)
+        prior_jac = prior * np.swapaxes(parent_world, -1, -2)  # (n, J-1, 3, 3)
         for j in range(1, num_joints):
             block = slice(3 * j, 3 * j + 3)
             pj = prior_jac[:, j - 1]
             hessian[:, block, block] += np.swapaxes(pj, -1, -2) @ pj
             gradient[:, block] += np.einsum("bji,bj->bi", pj, prior * angles[:, j - 1])
         diag = np.einsum("bii->bi", hessian)
-        damped = hessian + (damping[:, None] * (diag + 1e-9))[..., None] * np.eye(num_params)
+        damped = hessian + (damping[rows, None] * (diag + 1e-9))[..., None] * eye
         step = -np.linalg.solve(damped, gradient[..., None])[..., 0]
-        omega = step[:, :3 * num_joints].reshape(batch, num_joints, 3)
-        new_rot = update_local_rotations(body, rot_local, result.body.rotations, omega)
-        new_trans = trans + step[:, 3 * num_joints:]
-        new_result, new_diff, new_angles, new_cost = evaluate(new_rot, new_trans)
-        better = new_cost < cost
-        improvement = (cost - new_cost) / np.maximum(cost, 1e-300)
-        rot_local[better], trans[better] = new_rot[better], new_trans[better]
-        diff[better], angles[better], cost[better] = new_diff[better], new_angles[better], new_cost[better]
-        if better.any():
-            result = landmarks.compute(betas, rot_local, trans) if not better.all() else new_result
-        damping = np.where(better, damping / options.damping_down, damping * options.damping_up)
-        done |= (better & (improvement < options.relative_tolerance)) | (damping > options.max_damping)
+        omega = step[:, :3 * num_joints].reshape(count, num_joints, 3)
+        new_rot = update_local_rotations(body, rot_local[rows], result.body.rotations, omega)
+        new_trans = trans[rows] + step[:, 3 * num_joints:]
+        new_cost = evaluate(rows, new_rot, new_trans)[3]
+        better = new_cost < cost[rows]
+        improvement = (cost[rows] - new_cost) / np.maximum(cost[rows], 1e-300)
+        accepted = rows[better]
+        rot_local[accepted], trans[accepted], cost[accepted] = new_rot[better], new_trans[better], new_cost[better]
+        damping[rows] = np.where(better, damping[rows] / options.damping_down, damping[rows] * options.damping_up)
+        done[rows] |= (better & (improvement < options.relative_tolerance)) | (damping[rows] > options.max_damping)
         if done.all():
             break
+    result = landmarks.compute(betas, rot_local, trans)
     errors = np.linalg.norm(result.landmarks - filled, axis=-1)
     return PoseFitResult(rot_local, trans, np.where(visible, errors, np.nan), iteration)
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..body.model import BodyModel
 from ..layouts.landmarks import LandmarkResult, LayoutLandmarks
-from ..rotations import axis_angle_to_matrix, skew
+from ..rotations import axis_angle_to_matrix
 
 
 def subtree_matrix(parents: np.ndarray) -> np.ndarray:
@@ -52,52 +52,63 @@ class LandmarkJacobian:
     def _levers(self, skin, rest_points, point_weights, joints):
         """(B, K, J, 3): sum_{k in sub(j)} w_k (P_k - c_j) for K points with weights (K, J)."""
         carried = np.einsum("bkrc,bpc->bpkr", skin[..., :3], rest_points) + skin[:, None, :, :, 3]
-        sub_sum = np.einsum("jk,pk,bpkr->bpjr", self.subtree, point_weights, carried)
-        mass = point_weights @ self.subtree.T  # (K, J)
-        return sub_sum - mass[None, :, :, None] * joints[:, None]
-
-    def _point_jacobian(self, levers):
-        """(B, K, 3, P) from levers (B, K, J, 3); translation moves every skinned point rigidly."""
-        batch, num_points, num_joints = levers.shape[:3]
-        jac = np.empty((batch, num_points, 3, self.num_params))
-        jac[..., :3 * num_joints] = (-skew(levers)).transpose(0, 1, 3, 2, 4).reshape(batch, num_points, 3, 3 * num_joints)
-        jac[..., 3 * num_joints:] = np.eye(3)
-        return jac
+        subtree_weights = self.subtree[None] * point_weights[:, None, :]  # (K, J, J): w_k for k in sub(j)
+        mass = subtree_weights.sum(-1)  # (K, J)
+        return np.matmul(subtree_weights[None], carried) - mass[None, :, :, None] * joints[:, None]
 
     def __call__(self, result: LandmarkResult, betas=None) -> np.ndarray:
-        """(B, L, 3, 3J + 3) Jacobian at the pose that produced ``result``."""
+        """(B, L, 3, 3J + 3) Jacobian at the pose that produced ``result``.
+
+        Column (j, a) of a point with lever L_j is e_a x L_j (= -[L_j]_x e_a), built with
+        component shuffles and elementwise cross products: no small-matrix products."""
         lm = self.landmarks
         body = lm.body
         out = result.body
-        batch = out.joints.shape[0]
+        batch, num_joints = out.joints.shape[:2]
 
         def rest(ids, extra=0.0):
             points = body.shaped_vertices(betas, ids) + extra
             return np.broadcast_to(points, (batch,) + points.shape[1:])
 
-        base = self._point_jacobian(self._levers(out.skinning, rest(lm.marker_vertices, lm.offsets[None]),
-                                                 self.marker_weights, out.joints))
-        # Normal derivative through the one-ring faces.
-        support = self._point_jacobian(self._levers(out.skinning, rest(lm.support_vertices), self.support_weights, out.joints))
+        marker_levers = self._levers(out.skinning, rest(lm.marker_vertices, lm.offsets[None]), self.marker_weights, out.joints)
+        support_levers = self._levers(out.skinning, rest(lm.support_vertices), self.support_weights, out.joints)
         faces = lm.support_faces
         posed = out.vertices  # (B, S, 3): the forward pass skinned exactly the support
-        e1 = posed[:, faces[:, 1]] - posed[:, faces[:, 0]]
-        e2 = posed[:, faces[:, 2]] - posed[:, faces[:, 0]]
-        de1 = support[:, faces[:, 1]] - support[:, faces[:, 0]]
-        de2 = support[:, faces[:, 2]] - support[:, faces[:, 0]]
-        face_normal = np.cross(e1, e2)
-        d_face_normal = skew(e1) @ de2 - skew(e2) @ de1  # (B, F, 3, P)
-        normal = np.einsum("mf,bfc->bmc", self.incidence, face_normal)
-        d_normal = np.einsum("mf,bfcp->bmcp", self.incidence, d_face_normal)
-        length = np.linalg.norm(normal, axis=-1)[..., None, None]
-        unit = normal / length[..., 0]
-        projector = (np.eye(3) - unit[..., :, None] * unit[..., None, :]) / length
-        markers = base + lm.distances[None, :, None, None] * (projector @ d_normal)
+        e1 = (posed[:, faces[:, 1]] - posed[:, faces[:, 0]])[:, :, None]
+        e2 = (posed[:, faces[:, 2]] - posed[:, faces[:, 0]])[:, :, None]
+        lever1 = support_levers[:, faces[:, 1]] - support_levers[:, faces[:, 0]]  # (B, F, J, 3)
+        lever2 = support_levers[:, faces[:, 2]] - support_levers[:, faces[:, 0]]
+        d_face = np.stack([np.cross(_axis_cross(a, lever1), e2) + np.cross(e1, _axis_cross(a, lever2))
+                           for a in range(3)], axis=3)  # (B, F, J, 3 axes, 3 coords)
+        num_faces = faces.shape[0]
+        d_normal = np.matmul(self.incidence, d_face.reshape(batch, num_faces, -1)).reshape(
+            batch, -1, num_joints, 3, 3)  # (B, M, J, a, c)
+        normal = np.matmul(self.incidence, np.cross(e1[:, :, 0], e2[:, :, 0]))  # (B, M, 3)
+        length = np.linalg.norm(normal, axis=-1)
+        unit = normal / length[..., None]
+        along = np.einsum("bmjac,bmc->bmja", d_normal, unit)
+        d_unit = (d_normal - along[..., None] * unit[:, :, None, None]) / length[:, :, None, None, None]
+        marker_rot = np.stack([_axis_cross(a, marker_levers) for a in range(3)], axis=3)
+        marker_rot += lm.distances[None, :, None, None, None] * d_unit
 
         joint_ids = lm.joint_ids
         lever_joints = (out.joints[:, joint_ids, None] - out.joints[:, None]) * self.subtree.T[joint_ids][None, :, :, None]
-        joints = self._point_jacobian(lever_joints)
-        return np.concatenate([markers, joints], axis=1)
+        joint_rot = np.stack([_axis_cross(a, lever_joints) for a in range(3)], axis=3)
+        rot = np.concatenate([marker_rot, joint_rot], axis=1)  # (B, L, J, a, c)
+        num_landmarks = rot.shape[1]
+        jac = np.empty((batch, num_landmarks, 3, self.num_params))
+        jac[..., :3 * num_joints] = rot.transpose(0, 1, 4, 2, 3).reshape(batch, num_landmarks, 3, 3 * num_joints)
+        jac[..., 3 * num_joints:] = np.eye(3)
+        return jac
+
+
+def _axis_cross(axis: int, v: np.ndarray) -> np.ndarray:
+    """e_axis x v for vectors v (..., 3), by component shuffles."""
+    out = np.zeros_like(v)
+    i, j, k = axis, (axis + 1) % 3, (axis + 2) % 3
+    out[..., j] = -v[..., k]
+    out[..., k] = v[..., j]
+    return out
 
 
 def update_local_rotations(body: BodyModel, rot_local: np.ndarray, rot_world: np.ndarray,

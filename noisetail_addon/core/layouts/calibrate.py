@@ -1,0 +1,237 @@
+"""Layout calibration (MoSh's marker-placement step) on a labeled take.
+
+Fit one shape for the take and a pose per frame to the labeled markers, then move each marker
+to the surface placement that best explains it over the take, and repeat. A placement is a
+vertex, a stand-off along its normal and (optionally) a small rest-frame offset skinned with the
+vertex's weights. Robust statistics (medians, per-marker outlier frames) keep stretches where a
+marker slipped (e.g. a head band) from pulling the placement.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..body.model import BodyModel, vertex_normals
+from ..fit.frame_lm import PoseFitOptions, fit_poses
+from ..io.take import MarkerTake
+from .landmarks import LayoutLandmarks
+from .layout import Layout, LayoutMarker
+
+PLACEMENT_MODES = ("vertex", "standoff", "offset")
+
+
+@dataclass
+class CalibrationOptions:
+    rounds: int = 3
+    frame_step: int = 4  # use every n-th frame of the take
+    max_frames: int = 700  # at most this many frames (spread evenly) for speed
+    min_visible_fraction: float = 0.75  # frames with fewer matched markers visible are not used
+    min_matched_fraction: float = 0.5  # refuse a take that has fewer of the layout's labels
+    placement: str = "offset"  # "vertex": slide on the surface at fixed stand-off; "standoff": +own stand-off
+    standoff_range: tuple[float, float] = (0.0, 0.08)  # metres; wrist bars stand ~7 cm off the skin
+    max_offset: float = 0.03  # metres of free rest-frame offset (mode "offset")
+    shape_weight: float = 3e-3  # pull of each shape coefficient toward 0, per metre of marker error
+    shape_iterations: int = 3  # Gauss-Newton steps on the shape per round
+    outlier_mad: float = 4.0  # a marker's frame is an outlier beyond median + k * MAD of its error
+    pose: PoseFitOptions = field(default_factory=lambda: PoseFitOptions(iterations=20))
+
+    def __post_init__(self):
+        if self.placement not in PLACEMENT_MODES:
+            raise ValueError(f"placement must be one of {PLACEMENT_MODES}, got '{self.placement}'")
+
+
+@dataclass
+class CalibrationResult:
+    layout: Layout
+    labels: list[str]
+    rmse_before: np.ndarray  # (M,) per-marker RMSE (m) with the starting layout, shape fitted
+    rmse_after: np.ndarray
+    errors_after: np.ndarray  # (F_used, M) per-frame errors (m), NaN where not visible
+    inliers_after: np.ndarray  # (F_used, M) bool
+    frames: np.ndarray  # take frame indices used
+    betas: np.ndarray
+    seconds: float
+
+    def summary(self, errors=None, inliers=None) -> dict:
+        errors = self.errors_after if errors is None else errors
+        inliers = self.inliers_after if inliers is None else inliers
+        good = errors[inliers & np.isfinite(errors)]
+        return {"rmse_mm": float(np.sqrt(np.mean(good ** 2)) * 1e3), "median_mm": float(np.median(good) * 1e3),
+                "p95_mm": float(np.percentile(good, 95) * 1e3), "samples": int(good.size)}
+
+    def table(self) -> str:
+        rows = [f"{'marker':8s} {'before mm':>10s} {'after mm':>9s}"]
+        for label, before, after in zip(self.labels, self.rmse_before, self.rmse_after):
+            rows.append(f"{label:8s} {before * 1e3:10.1f} {after * 1e3:9.1f}")
+        s = self.summary()
+        before_all = float(np.sqrt(np.nanmean(self.rmse_before ** 2)) * 1e3)
+        rows.append(f"{'ALL':8s} {before_all:10.1f} {s['rmse_mm']:9.1f}   (after: median {s['median_mm']:.1f} mm, "
+                    f"p95 {s['p95_mm']:.1f} mm over {s['samples']} inlier samples, {len(self.frames)} frames)")
+        outlier_share = 1 - self.inliers_after[np.isfinite(self.errors_after)].mean()
+        rows.append(f"outlier samples excluded: {outlier_share:.1%}; time {self.seconds:.1f} s")
+        return "\n".join(rows)
+
+    def report(self) -> dict:
+        return {"layout": self.layout.name, "frames": self.frames.tolist(), "betas": self.betas.tolist(),
+                "summary_after": self.summary(), "seconds": self.seconds,
+                "rmse_before_all_mm": float(np.sqrt(np.nanmean(self.rmse_before ** 2)) * 1e3),
+                "markers": {label: {"rmse_before_mm": float(b * 1e3), "rmse_after_mm": float(a * 1e3)}
+                            for label, b, a in zip(self.labels, self.rmse_before, self.rmse_after)}}
+
+
+def match_markers(layout: Layout, take: MarkerTake, min_matched_fraction: float = 0.5) -> np.ndarray:
+    """(F, M) take points in layout-marker order (NaN where the take lacks the label)."""
+    if take.labels is None:
+        raise ValueError(f"{take.source_path}: calibration needs a labeled take; this one has no labels")
+    columns = {label.upper(): i for i, label in enumerate(take.labels)}
+    index = [columns.get(m.label.upper(), -1) for m in layout.markers]
+    matched = sum(i >= 0 for i in index)
+    if matched < min_matched_fraction * layout.num_markers:
+        missing = [m.label for m, i in zip(layout.markers, index) if i < 0]
+        raise ValueError(f"{take.source_path}: only {matched} of layout '{layout.name}''s {layout.num_markers} "
+                         f"labels are in the take; missing: {', '.join(missing)}")
+    out = np.full((take.num_frames, layout.num_markers, 3), np.nan)
+    for m, i in enumerate(index):
+        if i >= 0:
+            out[:, m] = take.points[:, i]
+    return out
+
+
+def _select_frames(observed: np.ndarray, valid: np.ndarray, options: CalibrationOptions) -> np.ndarray:
+    matched = np.isfinite(observed).all(-1).any(0)
+    seen = np.isfinite(observed).all(-1)[:, matched].mean(1)
+    candidates = np.flatnonzero(valid & (seen >= options.min_visible_fraction))[::options.frame_step]
+    if len(candidates) > options.max_frames:
+        candidates = candidates[np.linspace(0, len(candidates) - 1, options.max_frames).round().astype(int)]
+    if len(candidates) == 0:
+        raise ValueError("no frame of the take has enough labeled markers visible to calibrate")
+    return candidates
+
+
+def _robust_inliers(errors: np.ndarray, k: float) -> np.ndarray:
+    med = np.nanmedian(errors, axis=0)
+    mad = np.nanmedian(np.abs(errors - med), axis=0)
+    return np.isfinite(errors) & (errors <= med + k * 1.4826 * mad + 1e-4)
+
+
+class _Calibrator:
+    def __init__(self, body: BodyModel, layout: Layout, observed: np.ndarray, options: CalibrationOptions,
+                 progress: bool):
+        self.body, self.options, self.observed = body, options, observed
+        self.layout = layout.with_joints([])
+        self.betas = np.zeros(body.num_betas)
+        self.rot = self.trans = None
+        self.weights = np.isfinite(observed).all(-1).astype(np.float64)
+        self.progress = progress
+
+    def log(self, text: str):
+        if self.progress:
+            print(text, file=sys.stderr, flush=True)
+
+    def landmarks(self) -> LayoutLandmarks:
+        return LayoutLandmarks(self.body, self.layout)
+
+    def fit_poses(self):
+        fit = fit_poses(self.landmarks(), self.observed, self.betas, self.rot, self.trans, self.weights, self.options.pose)
+        self.rot, self.trans = fit.rot_local, fit.trans
+        return fit.residuals
+
+    def fit_shape(self):
+        """Gauss-Newton on the shared shape with poses fixed (finite-difference Jacobian in beta)."""
+        lm, step = self.landmarks(), 1e-3
+        visible = self.weights > 0
+        target = np.where(visible[..., None], self.observed, 0.0)
+        reg = self.options.shape_weight
+        for _ in range(self.options.shape_iterations):
+            base = lm(self.betas, self.rot, self.trans)
+            residual = ((base - target) * self.weights[..., None]).reshape(-1)
+            columns = []
+            for s in range(self.body.num_betas):
+                moved = self.betas.copy()
+                moved[s] += step
+                columns.append((((lm(moved, self.rot, self.trans) - base) / step) * self.weights[..., None]).reshape(-1))
+            jac = np.stack(columns, axis=1)
+            hessian = jac.T @ jac + reg ** 2 * np.eye(self.body.num_betas)
+            gradient = jac.T @ residual + reg ** 2 * self.betas
+            self.betas = self.betas - np.linalg.solve(hessian, gradient)
+
+    def errors(self) -> np.ndarray:
+        pred = self.landmarks()(self.betas, self.rot, self.trans)
+        return np.where(self.weights > 0, np.linalg.norm(pred - np.nan_to_num(self.observed), axis=-1), np.nan)
+
+    def place_markers(self, inliers: np.ndarray):
+        """Move each marker to the placement that best explains its inlier observations."""
+        body, options = self.body, self.options
+        rest_all = body.shaped_vertices(self.betas)[0]
+        normals_all = vertex_normals(rest_all[None], body.faces)[0]
+        out = body.forward(self.betas, self.rot, self.trans)
+        low, high = options.standoff_range
+        markers = []
+        for m, marker in enumerate(self.layout.markers):
+            use = inliers[:, m]
+            if use.sum() < 3:
+                markers.append(marker)
+                continue
+            # Observations carried back to the rest pose by the marker vertex's blended transform.
+            blended = np.einsum("j,bjrc->brc", body.weights[marker.vertex], out.skinning[use])
+            local = np.linalg.solve(blended[:, :, :3], (self.observed[use, m] - blended[:, :, 3])[..., None])[..., 0]
+            target = np.median(local, axis=0)
+            if options.placement == "vertex":
+                standoff = np.full(body.num_vertices, marker.distance_from_skin)
+            else:
+                standoff = np.clip(np.einsum("vc,vc->v", target - rest_all, normals_all), low, high)
+            miss = target - rest_all - standoff[:, None] * normals_all
+            vertex = int(np.argmin(np.einsum("vc,vc->v", miss, miss)))
+            offset = (0.0, 0.0, 0.0)
+            if options.placement == "offset":
+                vec = miss[vertex]
+                norm = np.linalg.norm(vec)
+                offset = tuple(float(c) for c in (vec if norm <= options.max_offset else vec * options.max_offset / norm))
+            markers.append(LayoutMarker(marker.label, vertex, float(standoff[vertex]), offset))
+        self.layout = Layout(self.layout.name, self.layout.body, markers, [], self.layout.description,
+                             self.layout.source_path, dict(self.layout.extra))
+
+
+def calibrate_layout(body: BodyModel, layout: Layout, take: MarkerTake, options: CalibrationOptions | None = None,
+                     progress: bool = False) -> CalibrationResult:
+    options = options or CalibrationOptions()
+    started = time.perf_counter()
+    layout.check_against(body)
+    observed_all = match_markers(layout, take, options.min_matched_fraction)
+    valid = np.ones(take.num_frames, bool) if take.valid is None else np.asarray(take.valid, bool)
+    frames = _select_frames(observed_all, valid, options)
+    cal = _Calibrator(body, layout, observed_all[frames], options, progress)
+    cal.log(f"calibrating '{layout.name}' on {len(frames)} frames of {take.source_path} ({options.placement} placement)")
+
+    def fit_body(label: str):
+        for _ in range(2):
+            cal.fit_poses()
+            cal.fit_shape()
+        cal.fit_poses()
+        errors = cal.errors()
+        inliers = _robust_inliers(errors, options.outlier_mad)
+        rms = np.sqrt(np.mean(errors[inliers] ** 2)) * 1e3
+        cal.log(f"  {label}: marker RMSE {rms:.1f} mm over inliers ({time.perf_counter() - started:.0f} s)")
+        return errors, inliers
+
+    errors, inliers = fit_body("starting layout")
+    rmse_before = _per_marker_rmse(errors, inliers)
+    for round_index in range(options.rounds):
+        cal.place_markers(inliers)
+        errors, inliers = fit_body(f"round {round_index + 1}/{options.rounds}")
+    description = (f"{layout.description} Calibrated on {take.source_path} "
+                   f"({len(frames)} frames, {options.placement} placement).").strip()
+    calibrated = Layout(layout.name, layout.body, cal.layout.markers, list(layout.joints), description,
+                        "", dict(layout.extra))
+    return CalibrationResult(calibrated, layout.marker_labels, rmse_before, _per_marker_rmse(errors, inliers),
+                             errors, inliers, frames, cal.betas, time.perf_counter() - started)
+
+
+def _per_marker_rmse(errors: np.ndarray, inliers: np.ndarray) -> np.ndarray:
+    squared = np.where(inliers, errors, np.nan) ** 2
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(np.nanmean(squared, axis=0))
