@@ -72,6 +72,20 @@ def _layout_check(args) -> int:
     return 0
 
 
+def _layout_place(args) -> int:
+    from .core.body import load_body
+    from .core.layouts.sites import place_layout
+
+    body = load_body(args.body)
+    layout = place_layout(body, args.set)
+    if args.name:
+        layout.name = args.name
+    layout.save(args.output)
+    print(f"wrote {args.output}: {layout.num_markers} '{args.set}' markers placed by anatomical rule on "
+          f"body '{body.name}' ({body.num_vertices} vertices); refine with `layout calibrate` on a labeled take")
+    return 0
+
+
 def _layout_calibrate(args) -> int:
     from .core.body import load_body
     from .core.io import read_take
@@ -99,7 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"NoiseTail {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    body = commands.add_parser("body", help="inspect body models").add_subparsers(dest="body_command", metavar="ACTION")
+    body_group = commands.add_parser("body", help="inspect body models")
+    body_group.set_defaults(group=body_group)
+    body = body_group.add_subparsers(dest="body_command", metavar="ACTION")
     info = body.add_parser("info", help="joint/vertex counts, shape dims, height")
     info.add_argument("path", help="body file (.npz/.pkl) or shipped body name")
     info.set_defaults(run=_body_info)
@@ -110,18 +126,26 @@ def build_parser() -> argparse.ArgumentParser:
     preview.add_argument("--size", type=int, default=420, help="panel size in pixels")
     preview.set_defaults(run=_body_preview)
 
-    layout = commands.add_parser("layout", help="marker layouts").add_subparsers(dest="layout_command", metavar="ACTION")
+    layout_group = commands.add_parser("layout", help="marker layouts")
+    layout_group.set_defaults(group=layout_group)
+    layout = layout_group.add_subparsers(dest="layout_command", metavar="ACTION")
     check = layout.add_parser("check", help="validate a layout against a body")
     check.add_argument("layout", help="layout JSON or shipped name")
     check.add_argument("--body", default=None, help="body file (default: the free body)")
     check.set_defaults(run=_layout_check)
+    place = layout.add_parser("place", help="place a marker set on any body by anatomical rule")
+    place.add_argument("--set", default="cmu41", help="marker set: cmu41 or superset")
+    place.add_argument("--body", default=None, help="body file (default: the free body)")
+    place.add_argument("--name", default="", help="layout name (default: the set's name)")
+    place.add_argument("-o", "--output", required=True, help="layout JSON to write")
+    place.set_defaults(run=_layout_place)
     calibrate = layout.add_parser("calibrate", help="fit marker placements to a labeled take (MoSh-style)")
     calibrate.add_argument("take", help="labeled recording (.c3d/.trc/.csv/.npz)")
     calibrate.add_argument("--layout", default="cmu41", help="starting layout (JSON or shipped name)")
     calibrate.add_argument("--body", default=None, help="body file (default: the free body)")
     calibrate.add_argument("-o", "--output", required=True, help="calibrated layout JSON")
     calibrate.add_argument("--report", default=None, help="JSON report of per-marker residuals")
-    calibrate.add_argument("--rounds", type=int, default=3, help="placement/pose alternation rounds")
+    calibrate.add_argument("--rounds", type=int, default=6, help="placement/pose alternation rounds")
     calibrate.add_argument("--frame-step", type=int, default=4, help="use every n-th frame")
     calibrate.add_argument("--quiet", action="store_true", help="no progress output")
     calibrate.set_defaults(run=_layout_calibrate)
@@ -133,8 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     run = getattr(args, "run", None)
     if run is None:
-        # A command group without its action (`body`, `layout`) or nothing at all: show help.
-        parser.parse_args((argv or [])[:1] + ["--help"] if argv else ["--help"])
+        # A command group without its action (`body`, `layout`) or nothing at all: show its help.
+        getattr(args, "group", parser).print_help(sys.stderr)
         return 2
     try:
         return run(args)

@@ -22,11 +22,13 @@ from .landmarks import LayoutLandmarks
 from .layout import Layout, LayoutMarker
 
 PLACEMENT_MODES = ("vertex", "standoff", "offset")
+# A marker moves only if its new placement lowers its mean squared error by this fraction.
+MIN_IMPROVEMENT = 1e-3
 
 
 @dataclass
 class CalibrationOptions:
-    rounds: int = 3
+    rounds: int = 6
     frame_step: int = 4  # use every n-th frame of the take
     max_frames: int = 700  # at most this many frames (spread evenly) for speed
     min_visible_fraction: float = 0.75  # frames with fewer matched markers visible are not used
@@ -37,7 +39,9 @@ class CalibrationOptions:
     shape_weight: float = 3e-3  # pull of each shape coefficient toward 0, per metre of marker error
     shape_iterations: int = 3  # Gauss-Newton steps on the shape per round
     outlier_mad: float = 4.0  # a marker's frame is an outlier beyond median + k * MAD of its error
-    pose: PoseFitOptions = field(default_factory=lambda: PoseFitOptions(iterations=20))
+    # A weak pull to rest: arms hanging down are ~1.2 rad from the T-pose rest, which a strong prior
+    # would bias (shoulder markers); labeled markers constrain every joint that matters here.
+    pose: PoseFitOptions = field(default_factory=lambda: PoseFitOptions(iterations=20, pose_prior_weight=0.005))
 
     def __post_init__(self):
         if self.placement not in PLACEMENT_MODES:
@@ -192,8 +196,17 @@ class _Calibrator:
                 norm = np.linalg.norm(vec)
                 offset = tuple(float(c) for c in (vec if norm <= options.max_offset else vec * options.max_offset / norm))
             markers.append(LayoutMarker(marker.label, vertex, float(standoff[vertex]), offset))
-        self.layout = Layout(self.layout.name, self.layout.body, markers, [], self.layout.description,
-                             self.layout.source_path, dict(self.layout.extra))
+        # Block coordinate descent: with shape and poses fixed, a marker keeps its old placement
+        # unless the new one explains its inlier observations better, so a round never gets worse
+        # by moving a marker (e.g. onto a neighbouring segment whose skinning fits it worse).
+        old_errors = self.errors()
+        candidate = Layout(self.layout.name, self.layout.body, markers, [], self.layout.description,
+                           self.layout.source_path, dict(self.layout.extra))
+        previous, self.layout = self.layout, candidate
+        new_errors = self.errors()
+        keep_old = ~(_mean_square(new_errors, inliers) < (1 - MIN_IMPROVEMENT) * _mean_square(old_errors, inliers))
+        self.layout.markers = [old if keep else new for old, new, keep in zip(previous.markers, markers, keep_old)]
+        return int((~keep_old).sum())
 
 
 def calibrate_layout(body: BodyModel, layout: Layout, take: MarkerTake, options: CalibrationOptions | None = None,
@@ -214,21 +227,34 @@ def calibrate_layout(body: BodyModel, layout: Layout, take: MarkerTake, options:
         cal.fit_poses()
         errors = cal.errors()
         inliers = _robust_inliers(errors, options.outlier_mad)
-        rms = np.sqrt(np.mean(errors[inliers] ** 2)) * 1e3
-        cal.log(f"  {label}: marker RMSE {rms:.1f} mm over inliers ({time.perf_counter() - started:.0f} s)")
-        return errors, inliers
+        rms = np.sqrt(np.mean(errors[inliers] ** 2))
+        cal.log(f"  {label}: marker RMSE {rms * 1e3:.1f} mm over inliers ({time.perf_counter() - started:.0f} s)")
+        return errors, inliers, rms
 
-    errors, inliers = fit_body("starting layout")
+    errors, inliers, rms = fit_body("starting layout")
     rmse_before = _per_marker_rmse(errors, inliers)
+    best = None
     for round_index in range(options.rounds):
-        cal.place_markers(inliers)
-        errors, inliers = fit_body(f"round {round_index + 1}/{options.rounds}")
+        moved = cal.place_markers(inliers)
+        errors, inliers, rms = fit_body(f"round {round_index + 1}/{options.rounds}, moved {moved} markers")
+        if best is None or rms < best[0]:
+            best = (rms, list(cal.layout.markers), errors, inliers, cal.betas.copy())
+        if moved == 0:
+            break
+    if best is not None:  # the refits re-select inliers, so keep the round that explained the take best
+        _, cal.layout.markers, errors, inliers, cal.betas = best
     description = (f"{layout.description} Calibrated on {take.source_path} "
                    f"({len(frames)} frames, {options.placement} placement).").strip()
     calibrated = Layout(layout.name, layout.body, cal.layout.markers, list(layout.joints), description,
                         "", dict(layout.extra))
     return CalibrationResult(calibrated, layout.marker_labels, rmse_before, _per_marker_rmse(errors, inliers),
                              errors, inliers, frames, cal.betas, time.perf_counter() - started)
+
+
+def _mean_square(errors: np.ndarray, inliers: np.ndarray) -> np.ndarray:
+    """(M,) mean squared error of each marker over its inlier frames."""
+    squared = np.where(inliers, errors, 0.0) ** 2
+    return squared.sum(0) / np.maximum(inliers.sum(0), 1)
 
 
 def _per_marker_rmse(errors: np.ndarray, inliers: np.ndarray) -> np.ndarray:
