@@ -95,7 +95,7 @@ def _layout_calibrate(args) -> int:
     body = load_body(args.body)
     layout = load_layout(args.layout, body)
     take = read_take(args.take)
-    options = CalibrationOptions(rounds=args.rounds, frame_step=args.frame_step)
+    options = CalibrationOptions(rounds=args.rounds, frame_step=args.frame_step, frame_offset=args.frame_offset)
     started = time.perf_counter()
     result = calibrate_layout(body, layout, take, options, progress=not args.quiet)
     result.layout.save(args.output)
@@ -145,8 +145,10 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--body", default=None, help="body file (default: the free body)")
     calibrate.add_argument("-o", "--output", required=True, help="calibrated layout JSON")
     calibrate.add_argument("--report", default=None, help="JSON report of per-marker residuals")
-    calibrate.add_argument("--rounds", type=int, default=6, help="placement/pose alternation rounds")
+    calibrate.add_argument("--rounds", type=int, default=6, help="placement/pose alternation rounds (0: only fit and report)")
     calibrate.add_argument("--frame-step", type=int, default=4, help="use every n-th frame")
+    calibrate.add_argument("--frame-offset", type=int, default=0,
+                           help="first sampled frame; with --rounds 0, evaluates a layout on frames it was not calibrated on")
     calibrate.add_argument("--quiet", action="store_true", help="no progress output")
     calibrate.set_defaults(run=_layout_calibrate)
     return parser

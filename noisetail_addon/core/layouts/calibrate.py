@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +31,7 @@ MIN_IMPROVEMENT = 1e-3
 class CalibrationOptions:
     rounds: int = 6
     frame_step: int = 4  # use every n-th frame of the take
+    frame_offset: int = 0  # start the every-n-th sampling here (evaluate on frames calibration did not use)
     max_frames: int = 700  # at most this many frames (spread evenly) for speed
     min_visible_fraction: float = 0.75  # frames with fewer matched markers visible are not used
     min_matched_fraction: float = 0.5  # refuse a take that has fewer of the layout's labels
@@ -61,11 +63,14 @@ class CalibrationResult:
     seconds: float
 
     def summary(self, errors=None, inliers=None) -> dict:
+        """Inlier statistics, plus the RMSE over every visible sample (outliers included)."""
         errors = self.errors_after if errors is None else errors
         inliers = self.inliers_after if inliers is None else inliers
         good = errors[inliers & np.isfinite(errors)]
+        visible = errors[np.isfinite(errors)]
         return {"rmse_mm": float(np.sqrt(np.mean(good ** 2)) * 1e3), "median_mm": float(np.median(good) * 1e3),
-                "p95_mm": float(np.percentile(good, 95) * 1e3), "samples": int(good.size)}
+                "p95_mm": float(np.percentile(good, 95) * 1e3), "samples": int(good.size),
+                "rmse_all_visible_mm": float(np.sqrt(np.mean(visible ** 2)) * 1e3), "visible_samples": int(visible.size)}
 
     def table(self) -> str:
         rows = [f"{'marker':8s} {'before mm':>10s} {'after mm':>9s}"]
@@ -76,7 +81,8 @@ class CalibrationResult:
         rows.append(f"{'ALL':8s} {before_all:10.1f} {s['rmse_mm']:9.1f}   (after: median {s['median_mm']:.1f} mm, "
                     f"p95 {s['p95_mm']:.1f} mm over {s['samples']} inlier samples, {len(self.frames)} frames)")
         outlier_share = 1 - self.inliers_after[np.isfinite(self.errors_after)].mean()
-        rows.append(f"outlier samples excluded: {outlier_share:.1%}; time {self.seconds:.1f} s")
+        rows.append(f"outlier samples excluded: {outlier_share:.1%} (RMSE over all visible samples "
+                    f"{s['rmse_all_visible_mm']:.1f} mm); time {self.seconds:.1f} s")
         return "\n".join(rows)
 
     def report(self) -> dict:
@@ -108,7 +114,7 @@ def match_markers(layout: Layout, take: MarkerTake, min_matched_fraction: float 
 def _select_frames(observed: np.ndarray, valid: np.ndarray, options: CalibrationOptions) -> np.ndarray:
     matched = np.isfinite(observed).all(-1).any(0)
     seen = np.isfinite(observed).all(-1)[:, matched].mean(1)
-    candidates = np.flatnonzero(valid & (seen >= options.min_visible_fraction))[::options.frame_step]
+    candidates = np.flatnonzero(valid & (seen >= options.min_visible_fraction))[options.frame_offset::options.frame_step]
     if len(candidates) > options.max_frames:
         candidates = candidates[np.linspace(0, len(candidates) - 1, options.max_frames).round().astype(int)]
     if len(candidates) == 0:
@@ -243,7 +249,7 @@ def calibrate_layout(body: BodyModel, layout: Layout, take: MarkerTake, options:
             break
     if best is not None:  # the refits re-select inliers, so keep the round that explained the take best
         _, cal.layout.markers, errors, inliers, cal.betas = best
-    description = (f"{layout.description} Calibrated on {take.source_path} "
+    description = (f"{layout.description} Calibrated on {Path(take.source_path).name} "
                    f"({len(frames)} frames, {options.placement} placement).").strip()
     calibrated = Layout(layout.name, layout.body, cal.layout.markers, list(layout.joints), description,
                         "", dict(layout.extra))
