@@ -38,7 +38,10 @@ class CalibrationOptions:
     placement: str = "offset"  # "vertex": slide on the surface at fixed stand-off; "standoff": +own stand-off
     standoff_range: tuple[float, float] = (0.0, 0.08)  # metres; wrist bars stand ~7 cm off the skin
     max_offset: float = 0.03  # metres of free rest-frame offset (mode "offset")
-    shape_weight: float = 3e-3  # pull of each shape coefficient toward 0, per metre of marker error
+    # Pull of each shape coefficient toward 0, per frame, in metres of marker error per unit of beta:
+    # the shape is one for the whole take, so its prior is counted once per frame it explains. Weak
+    # priors let the shape absorb marker placement (betas of 20-30, absurd bodies).
+    shape_weight: float = 0.01
     shape_iterations: int = 3  # Gauss-Newton steps on the shape per round
     outlier_mad: float = 4.0  # a marker's frame is an outlier beyond median + k * MAD of its error
     # A weak pull to rest: arms hanging down are ~1.2 rad from the T-pose rest, which a strong prior
@@ -155,7 +158,7 @@ class _Calibrator:
         lm, step = self.landmarks(), 1e-3
         visible = self.weights > 0
         target = np.where(visible[..., None], self.observed, 0.0)
-        reg = self.options.shape_weight
+        reg = self.options.shape_weight * np.sqrt(len(self.observed))
         for _ in range(self.options.shape_iterations):
             base = lm(self.betas, self.rot, self.trans)
             residual = ((base - target) * self.weights[..., None]).reshape(-1)
