@@ -151,6 +151,15 @@ def build_parser() -> argparse.ArgumentParser:
                            help="first sampled frame; with --rounds 0, evaluates a layout on frames it was not calibrated on")
     calibrate.add_argument("--quiet", action="store_true", help="no progress output")
     calibrate.set_defaults(run=_layout_calibrate)
+
+    # The main job and its companions live beside the code they drive.
+    from .core.bench import add_bench_parser
+    from .core.evaluate_real import add_evaluate_real_parser
+    from .core.pipeline import add_solve_parser
+
+    add_solve_parser(commands)
+    add_evaluate_real_parser(commands)
+    add_bench_parser(commands)
     return parser
 
 

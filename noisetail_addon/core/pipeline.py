@@ -1,0 +1,509 @@
+"""The offline solve: recording -> landmarks -> noise-aware body fit -> SMPL-format motion.
+
+    result = solve_take(take, model)            # a LandmarkModel: raw, unlabeled clouds
+    result = solve_take(take)                   # no model: the take's own labeled markers
+    result.save("out.npz")                      # AMASS-style arrays + landmarks, sigma, status
+
+``solve_take`` reads the take's points, gets landmarks (a ``core.infer.LandmarkModel`` run in
+batches, or — for labeled takes, "--labeled" — the take's markers matched to the layout by label,
+joints unobserved), fits one shape for the take and a pose and translation per frame
+(``core.fit.take_fit``), and returns a ``SolveResult``. ``progress(done, total)`` is called as
+frames are solved; setting ``cancel`` (a ``threading.Event``) stops between batches and returns
+what is solved (status ``cancelled`` for the rest), as does Ctrl-C with ``interruptible=True``.
+
+Command line (hook: ``add_solve_parser(subcommands)``)::
+
+    python -m noisetail_addon solve INPUT [-o OUT.npz] [--blend OUT.blend] [--model M.onnx]
+        [--body B] [--layout L] [--frames a:b] [--json report.json] [--labeled] [--bvh OUT.bvh]
+        [--preview OUT.png] [--method noise_aware|plain|barron] [--use both|markers|joints] [--quiet]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from .body import BodyModel, load_body
+from .fit.fast_landmarks import FastLandmarks
+from .fit.noise_aware import BodyFitter, FitOptions
+from .fit.prior import load_pose_prior
+from .fit.take_fit import STATUS_CANCELLED, TakeFitOptions, fit_take
+from .io.take import MarkerTake
+from .layouts import Layout, LayoutLandmarks, load_layout
+from .layouts.layout import ASSET_LAYOUTS
+from .rotations import matrix_to_axis_angle
+
+RESULT_FORMAT = "noisetail-solve-1"
+DEFAULT_LAYOUTS = ("cmu41", "cmu41_anatomical")  # the first shipped one is the default
+INFERENCE_BATCH = 256
+SOLVED_STATUSES = ("ok", "poor_fit")
+
+
+class SolveError(ValueError):
+    pass
+
+
+@dataclass
+class SolveOptions:
+    """Options of a solve (flat, by name, so that the Blender add-on can pass a dict)."""
+
+    method: str = "noise_aware"  # noise_aware | plain | barron
+    use: str = "both"  # landmarks in the data term: both | markers | joints
+    solver: str = "lm"  # lm | lbfgs (slow, the paper's quasi-Newton)
+    sigma_init: float = 0.01
+    sigma_min: float = 0.003
+    sigma_floor_relative: float = 1.5
+    prior_weight: float = 0.01
+    shape_weight: float = 0.5
+    smooth_weight: float = 0.0  # temporal smoothness (off by default)
+    stage2_translation: bool = True
+    prior: str | None = None  # pose prior file, "isotropic", or None for the shipped one
+    shape_frames: int = 40
+    lanes: int = 64
+    window: int = 1  # frames sharing one sigma per landmark
+    warm_stage1: int = 2
+    warm_stage2: int = 3
+    min_landmarks: int = 12
+    betas: list | None = None  # a known shape (skips the shape stage)
+    inference_batch: int = INFERENCE_BATCH
+    interruptible: bool = False  # Ctrl-C returns the partial result instead of raising
+
+    def fit_options(self) -> FitOptions:
+        return FitOptions(method=self.method, use=self.use, solver=self.solver, sigma_init=self.sigma_init,
+                          sigma_min=self.sigma_min, sigma_floor_relative=self.sigma_floor_relative,
+                          prior_weight=self.prior_weight, shape_weight=self.shape_weight,
+                          smooth_weight=self.smooth_weight, stage2_translation=self.stage2_translation)
+
+    def take_options(self) -> TakeFitOptions:
+        return TakeFitOptions(fit=self.fit_options(), shape_frames=self.shape_frames, lanes=self.lanes,
+                              window=self.window, warm_stage1=self.warm_stage1, warm_stage2=self.warm_stage2,
+                              min_landmarks=self.min_landmarks,
+                              betas=None if self.betas is None else np.asarray(self.betas, dtype=np.float64))
+
+    @classmethod
+    def from_any(cls, options) -> "SolveOptions":
+        if options is None:
+            return cls()
+        if isinstance(options, cls):
+            return options
+        if isinstance(options, dict):
+            known = {f.name for f in fields(cls)}
+            return cls(**{k: v for k, v in options.items() if k in known})
+        raise TypeError(f"options must be SolveOptions or a dict, got {type(options).__name__}")
+
+
+@dataclass
+class SolveResult:
+    """A solved take. AMASS-style: ``poses`` (F, 24, 3) local axis-angle (SMPL joint order; frames
+    that were not solved hold the nearest solved pose, see ``status``), ``trans`` (F, 3),
+    ``betas`` (S,), ``mocap_framerate``; NoiseTail's frame: metres, Y up (AMASS is Z up)."""
+
+    poses: np.ndarray
+    trans: np.ndarray
+    betas: np.ndarray
+    mocap_framerate: float
+    frames: np.ndarray  # (F,) the take's own frame numbers
+    landmarks: np.ndarray  # (F, L, 3) the landmarks the body was fitted to (NaN: missing)
+    fitted_landmarks: np.ndarray  # (F, L, 3) the solved body's landmarks
+    landmark_labels: list[str]
+    sigma: np.ndarray  # (F, L) fitted sigma per landmark (m)
+    residuals: np.ndarray  # (F, L) |landmark - fitted| (m)
+    status: np.ndarray  # (F,) str: ok, poor_fit, invalid_frame, too_few_landmarks, cancelled
+    report: dict = field(default_factory=dict)
+    body_name: str = ""
+    body_path: str = ""
+    layout_name: str = ""
+    joint_names: list[str] = field(default_factory=list)
+    source_path: str = ""
+    confidences: np.ndarray | None = None  # (F, L) model confidence, when a model was used
+
+    @property
+    def solved(self) -> np.ndarray:
+        return np.isin(self.status, SOLVED_STATUSES)
+
+    @property
+    def frame_residuals(self) -> np.ndarray:
+        """(F,) RMS landmark residual per frame over the landmarks that were fitted (m)."""
+        used = np.isfinite(self.sigma) & np.isfinite(self.residuals)
+        squared = np.where(used, self.residuals, 0.0) ** 2
+        count = used.sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(count > 0, np.sqrt(squared.sum(1) / np.maximum(count, 1)), np.nan)
+
+    def save(self, path: str | Path) -> None:
+        arrays = {
+            "format": np.array(RESULT_FORMAT), "poses": self.poses.astype(np.float32),
+            "trans": self.trans.astype(np.float32), "betas": self.betas.astype(np.float32),
+            "mocap_framerate": np.array(self.mocap_framerate), "gender": np.array("neutral"),
+            "up_axis": np.array("y"), "units": np.array("m"),
+            "frames": self.frames.astype(np.int64), "landmarks": self.landmarks.astype(np.float32),
+            "fitted_landmarks": self.fitted_landmarks.astype(np.float32),
+            "landmark_labels": np.array(self.landmark_labels), "sigma": self.sigma.astype(np.float32),
+            "residuals": self.residuals.astype(np.float32), "status": np.array(self.status).astype(str),
+            "report": np.array(json.dumps(self.report)), "body_name": np.array(self.body_name),
+            "body_path": np.array(self.body_path), "layout_name": np.array(self.layout_name),
+            "joint_names": np.array(self.joint_names), "source_path": np.array(self.source_path),
+        }
+        if self.confidences is not None:
+            arrays["confidences"] = self.confidences.astype(np.float32)
+        np.savez_compressed(path, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SolveResult":
+        with np.load(path, allow_pickle=False) as data:
+            if str(data.get("format", "")) != RESULT_FORMAT:
+                raise SolveError(f"{path}: not a NoiseTail solve result")
+            text = lambda key: str(data[key]) if key in data.files else ""  # noqa: E731
+            return cls(poses=data["poses"].astype(np.float64), trans=data["trans"].astype(np.float64),
+                       betas=data["betas"].astype(np.float64), mocap_framerate=float(data["mocap_framerate"]),
+                       frames=data["frames"], landmarks=data["landmarks"].astype(np.float64),
+                       fitted_landmarks=data["fitted_landmarks"].astype(np.float64),
+                       landmark_labels=[str(s) for s in data["landmark_labels"]],
+                       sigma=data["sigma"].astype(np.float64), residuals=data["residuals"].astype(np.float64),
+                       status=data["status"].astype(str), report=json.loads(text("report") or "{}"),
+                       body_name=text("body_name"), body_path=text("body_path"), layout_name=text("layout_name"),
+                       joint_names=[str(s) for s in data["joint_names"]], source_path=text("source_path"),
+                       confidences=data["confidences"].astype(np.float64) if "confidences" in data.files else None)
+
+
+# ---------------------------------------------------------------------------- inputs
+def default_layout_name() -> str:
+    for name in DEFAULT_LAYOUTS:
+        if (ASSET_LAYOUTS / f"{name}.json").exists():
+            return name
+    raise SolveError(f"no default layout shipped ({', '.join(DEFAULT_LAYOUTS)}); pass a layout")
+
+
+def _resolve_body(body) -> BodyModel:
+    return body if isinstance(body, BodyModel) else load_body(body)
+
+
+def _resolve_layout(layout, body: BodyModel, model) -> Layout:
+    if isinstance(layout, Layout):
+        return layout.check_against(body)
+    if layout is None and model is not None:
+        name = getattr(getattr(model, "metadata", None), "layout", None) or getattr(model, "layout", None)
+        if isinstance(name, Layout):
+            return name.check_against(body)
+        if name:
+            layout = name
+    return load_layout(layout or default_layout_name(), body)
+
+
+def _frame_slice(frames, num_frames: int) -> slice:
+    if frames is None:
+        return slice(0, num_frames)
+    if isinstance(frames, slice):
+        return frames
+    if isinstance(frames, str):
+        return parse_frames(frames)
+    start, stop = frames
+    return slice(start, stop)
+
+
+def parse_frames(text: str) -> slice:
+    """'a:b' (either may be empty; b exclusive), like Python slicing of the take's frames."""
+    parts = text.split(":")
+    if len(parts) not in (2, 3):
+        raise SolveError(f"--frames takes 'start:stop' (e.g. 0:600), got '{text}'")
+    values = [int(p) if p.strip() else None for p in parts]
+    return slice(*values)
+
+
+def labeled_targets(take: MarkerTake, layout: Layout) -> np.ndarray:
+    """(F, L, 3): the take's markers in layout order by label (NaN where absent); joints NaN."""
+    from .layouts.calibrate import match_markers
+
+    markers = match_markers(layout, take)
+    joints = np.full((take.num_frames, len(layout.joints), 3), np.nan)
+    return np.concatenate([markers, joints], axis=1)
+
+
+def model_landmarks(model, points: np.ndarray, valid: np.ndarray, batch: int, layout: Layout, progress=None,
+                    cancel=None):
+    """Run the landmark model on the valid frames in batches: (landmarks, sigma, confidence)."""
+    num_frames = points.shape[0]
+    labels = list(getattr(model, "labels", []) or [])
+    if labels and labels != layout.landmark_labels:
+        raise SolveError(f"the model's landmarks ({len(labels)}) do not match layout '{layout.name}' "
+                         f"({layout.num_landmarks}); use the model's own layout")
+    num_landmarks = layout.num_landmarks
+    out = np.full((num_frames, num_landmarks, 3), np.nan)
+    sigma = np.full((num_frames, num_landmarks), np.nan)
+    confidence = np.full((num_frames, num_landmarks), np.nan)
+    rows = np.flatnonzero(valid)
+    for start in range(0, len(rows), batch):
+        idx = rows[start:start + batch]
+        est = model.predict(points[idx])
+        positions = getattr(est, "positions", None)
+        if positions is None:  # a (landmarks, confidences) pair
+            positions, conf = est
+            spread = None
+        else:
+            conf = getattr(est, "confidence", None)
+            spread = getattr(est, "sigma_rms", None)
+        out[idx] = positions
+        if conf is not None:
+            confidence[idx] = conf
+        if spread is not None:
+            sigma[idx] = spread
+        if cancel is not None and cancel.is_set():
+            break
+    return out, (sigma if np.isfinite(sigma).any() else None), (confidence if np.isfinite(confidence).any() else None)
+
+
+# ---------------------------------------------------------------------------- solve
+def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None, options=None,
+               progress=None, cancel=None) -> SolveResult:
+    """Solve ``take`` (see the module text). ``model``: a ``LandmarkModel`` or None (labeled
+    mode); ``body``: a ``BodyModel``, a body file / shipped name, or None (anny24); ``layout``: a
+    ``Layout`` or name (default: the model's, else cmu41); ``frames``: a slice, (a, b) or 'a:b'."""
+    started = time.perf_counter()
+    opts = SolveOptions.from_any(options)
+    body = _resolve_body(body)
+    layout = _resolve_layout(layout, body, model)
+    sl = _frame_slice(frames, take.num_frames)
+    if sl != slice(0, take.num_frames):
+        take = take.subset(sl)
+    if take.num_frames == 0:
+        raise SolveError("no frames to solve (empty take or frame range)")
+    points = np.asarray(take.points, dtype=np.float64)
+    valid = np.asarray(take.valid, dtype=bool)
+    mode = "model" if model is not None else "labeled"
+    timings = {}
+    t0 = time.perf_counter()
+    seed = confidences = None
+    if model is None:
+        if take.labels is None:
+            raise SolveError(f"{take.source_path or 'take'}: no landmark model given and the take is unlabeled; "
+                             "a landmark model is needed for raw clouds (none ships yet: pass --model M.onnx)")
+        targets = labeled_targets(take, layout)
+    else:
+        targets, seed, confidences = model_landmarks(model, points, valid, opts.inference_batch, layout,
+                                                     progress=progress, cancel=cancel)
+    timings["landmarks_s"] = time.perf_counter() - t0
+
+    landmarks = LayoutLandmarks(body, layout)
+    fast = FastLandmarks(landmarks)
+    fitter = BodyFitter(fast, load_pose_prior(opts.prior), opts.fit_options())
+    fit = fit_take(fitter, targets, confidences=None if seed is not None else confidences, valid=valid,
+                   options=opts.take_options(), progress=progress, cancel=cancel,
+                   interruptible=opts.interruptible, sigma_seed=seed)
+    timings.update(fit.timings)
+
+    solved = fit.solved
+    poses = np.zeros((take.num_frames, body.num_joints, 3))
+    poses[solved] = matrix_to_axis_angle(fit.rot_local[solved])
+    trans = fit.trans.copy()
+    _hold_fill(poses, trans, solved)
+    fitted = np.full_like(targets, np.nan)
+    if solved.any():
+        fitted = fast(fit.betas, poses, trans)
+    status = fit.status.copy()
+    if fit.interrupted or (cancel is not None and cancel.is_set()):
+        status[(status == STATUS_CANCELLED)] = STATUS_CANCELLED
+    frame_numbers = take.first_frame + np.arange(take.num_frames)
+    result = SolveResult(
+        poses=poses, trans=trans, betas=fit.betas, mocap_framerate=float(take.fps), frames=frame_numbers,
+        landmarks=targets, fitted_landmarks=fitted, landmark_labels=layout.landmark_labels, sigma=fit.sigma,
+        residuals=fit.residuals, status=status, body_name=body.name, body_path=body.source_path,
+        layout_name=layout.name, joint_names=list(body.joint_names), source_path=take.source_path,
+        confidences=confidences)
+    result.report = build_report(result, fit, mode, opts, timings, time.perf_counter() - started,
+                                 interrupted=fit.interrupted, cancelled=cancel is not None and cancel.is_set())
+    return result
+
+
+def _hold_fill(poses: np.ndarray, trans: np.ndarray, solved: np.ndarray) -> None:
+    """Frames that were not solved take the nearest solved frame's pose and translation."""
+    if solved.all() or not solved.any():
+        return
+    index = np.flatnonzero(solved)
+    nearest = index[np.clip(np.searchsorted(index, np.arange(len(solved))), 0, len(index) - 1)]
+    before = index[np.clip(np.searchsorted(index, np.arange(len(solved))) - 1, 0, len(index) - 1)]
+    frames = np.arange(len(solved))
+    use_before = np.abs(frames - before) < np.abs(nearest - frames)
+    source = np.where(use_before, before, nearest)
+    poses[~solved] = poses[source[~solved]]
+    trans[~solved] = trans[source[~solved]]
+
+
+def build_report(result: SolveResult, fit, mode: str, opts: SolveOptions, timings: dict, wall: float,
+                 interrupted: bool = False, cancelled: bool = False) -> dict:
+    status = result.status
+    reasons, counts = np.unique(status, return_counts=True)
+    solved = result.solved
+    used = np.isfinite(result.sigma) & np.isfinite(result.residuals) & solved[:, None]
+    values = result.residuals[used]
+    frames_s = timings.get("frames_s", 0.0)
+    solved_count = int(solved.sum())
+    report = {
+        "mode": mode, "method": opts.method, "use": opts.use, "layout": result.layout_name, "body": result.body_name,
+        "source": result.source_path, "frames_total": int(len(status)), "frames_solved": solved_count,
+        "frames_skipped": {str(r): int(c) for r, c in zip(reasons, counts) if r not in SOLVED_STATUSES},
+        "frames_by_status": {str(r): int(c) for r, c in zip(reasons, counts)},
+        "residual_median_mm": float(np.median(values) * 1e3) if values.size else None,
+        "residual_p95_mm": float(np.percentile(values, 95) * 1e3) if values.size else None,
+        "sigma_median_mm": float(np.nanmedian(result.sigma[used]) * 1e3) if values.size else None,
+        "betas": [float(b) for b in result.betas], "shape_frames": int(len(fit.shape_frames)),
+        "cold_frames": int(fit.cold.sum()), "wall_s": wall, "timings_s": {k: float(v) for k, v in timings.items()},
+        "fit_ms_per_frame": (frames_s / solved_count * 1e3) if solved_count else None,
+        "fit_cpu_ms_per_frame": (timings.get("frames_cpu_s", 0.0) / solved_count * 1e3) if solved_count else None,
+        "fps": (solved_count / wall) if wall > 0 else None, "interrupted": bool(interrupted),
+        "cancelled": bool(cancelled), "partial": bool(interrupted or cancelled),
+    }
+    return report
+
+
+def format_report(report: dict) -> str:
+    lines = [f"solved {report['frames_solved']}/{report['frames_total']} frames "
+             f"({report['mode']}, {report['method']}, layout {report['layout']}, body {report['body']})"]
+    if report["frames_skipped"]:
+        lines.append("skipped: " + ", ".join(f"{k} {v}" for k, v in report["frames_skipped"].items()))
+    if report["residual_median_mm"] is not None:
+        lines.append(f"landmark residual: median {report['residual_median_mm']:.1f} mm, "
+                     f"p95 {report['residual_p95_mm']:.1f} mm; sigma median {report['sigma_median_mm']:.1f} mm")
+    ms = report.get("fit_ms_per_frame")
+    lines.append(f"time {report['wall_s']:.1f} s ({report['fps']:.1f} frames/s overall"
+                 + (f"; fit {ms:.2f} ms/frame wall, {report['fit_cpu_ms_per_frame']:.2f} ms/frame CPU)" if ms else ")"))
+    if report["partial"]:
+        lines.append("PARTIAL: the solve was " + ("interrupted" if report["interrupted"] else "cancelled")
+                     + "; unsolved frames are marked 'cancelled'")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- preview
+def write_preview(result: SolveResult, path: str | Path, body=None, count: int = 4, panel_size: int = 320) -> list[int]:
+    """PNG of ``count`` solved frames spread over the take: the solved mesh, the landmarks it was
+    fitted to (red) and the solved body's landmarks (blue). Returns the frame indices drawn."""
+    from .preview import MARKER_COLOUR, Panel, render_panels, write_png
+
+    body = _resolve_body(body if body is not None else (result.body_path or None))
+    solved = np.flatnonzero(result.solved)
+    if len(solved) == 0:
+        raise SolveError("no solved frame to preview")
+    picks = solved[np.linspace(0, len(solved) - 1, min(count, len(solved))).round().astype(int)]
+    panels = []
+    for f in picks:
+        out = body.forward(result.betas, result.poses[f][None], result.trans[f][None], vertex_ids="all")
+        observed = result.landmarks[f]
+        observed = observed[np.isfinite(observed).all(-1)]
+        fitted = result.fitted_landmarks[f]
+        bones = (out.joints[0, body.parents[1:]], out.joints[0, 1:])
+        panels.append(Panel(out.vertices[0], body.faces, [bones], [(fitted, (40, 90, 220)), (observed, MARKER_COLOUR)],
+                            view="front", title=f"frame {int(result.frames[f])}"))
+    write_png(path, render_panels(panels, panel_size=panel_size))
+    return [int(f) for f in picks]
+
+
+# ---------------------------------------------------------------------------- command line
+class _Progress:
+    """tqdm when installed, else one refreshed stderr line."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.bar = None
+        self.last = 0.0
+        self.started = time.perf_counter()
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.quiet:
+            return
+        if self.bar is None:
+            try:
+                from tqdm import tqdm
+                self.bar = tqdm(total=total, unit="frame", desc="solving", file=sys.stderr)
+            except ImportError:
+                self.bar = False
+        if self.bar:
+            self.bar.update(done - self.bar.n)
+            return
+        now = time.perf_counter()
+        if now - self.last > 0.5 or done == total:
+            self.last = now
+            rate = done / max(now - self.started, 1e-9)
+            print(f"\rsolving {done}/{total} frames ({rate:.0f} frames/s)", end="" if done < total else "\n",
+                  file=sys.stderr, flush=True)
+
+    def close(self):
+        if self.bar:
+            self.bar.close()
+
+
+def add_solve_parser(subcommands):
+    """Register ``solve`` on the CLI's subparsers (``args.run(args)`` runs it)."""
+    p = subcommands.add_parser("solve", help="solve a recording onto the body (landmarks -> noise-aware fit)")
+    p.add_argument("input", help="recording (.c3d/.trc/.csv/.npz)")
+    p.add_argument("-o", "--output", default=None, help="result .npz (default: INPUT stem + _solved.npz)")
+    p.add_argument("--blend", default=None, help="also write a .blend (needs Blender's bpy)")
+    p.add_argument("--model", default=None, help="landmark model .onnx (raw, unlabeled clouds)")
+    p.add_argument("--labeled", action="store_true", help="use the take's own labeled markers (no network)")
+    p.add_argument("--body", default=None, help="body file or shipped name (default: anny24)")
+    p.add_argument("--layout", default=None, help="layout JSON or shipped name (default: the model's, else cmu41)")
+    p.add_argument("--frames", default=None, help="frame range start:stop of the take")
+    p.add_argument("--json", default=None, help="write the report as JSON")
+    p.add_argument("--bvh", default=None, help="also write the solved skeleton as BVH")
+    p.add_argument("--preview", default=None, help="PNG of a few solved frames (mesh + landmarks)")
+    p.add_argument("--method", default="noise_aware", choices=("noise_aware", "plain", "barron"))
+    p.add_argument("--use", default="both", choices=("both", "markers", "joints"))
+    p.add_argument("--prior", default=None, help="pose prior .npz or 'isotropic' (default: shipped)")
+    p.add_argument("--window", type=int, default=1, help="frames sharing one sigma per landmark")
+    p.add_argument("--smooth", type=float, default=0.0, help="temporal smoothness weight (0: off)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(run=run_solve_command)
+    return p
+
+
+def run_solve_command(args) -> int:
+    from .io import read_take
+
+    if args.model is None and not args.labeled:
+        print("error: no landmark model: pass --model M.onnx for raw clouds (a shipped model comes later), "
+              "or --labeled to solve a labeled take from its own markers", file=sys.stderr)
+        return 2
+    model = None
+    if args.model is not None and not args.labeled:
+        try:
+            from .infer import LandmarkModel
+        except ImportError as exc:
+            print(f"error: landmark inference is not available ({exc})", file=sys.stderr)
+            return 2
+        model = LandmarkModel(args.model)
+    take = read_take(args.input)
+    options = SolveOptions(method=args.method, use=args.use, prior=args.prior, window=args.window,
+                           smooth_weight=args.smooth, interruptible=True)
+    progress = _Progress(args.quiet)
+    try:
+        result = solve_take(take, model, args.body, args.layout, args.frames, options, progress=progress)
+    finally:
+        progress.close()
+    output = Path(args.output) if args.output else Path(args.input).with_name(Path(args.input).stem + "_solved.npz")
+    result.save(output)
+    print(format_report(result.report))
+    print(f"wrote {output}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.report, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    if args.bvh:
+        from .export_bvh import write_bvh
+        write_bvh(args.bvh, result, body=args.body)
+        print(f"wrote {args.bvh}")
+    if args.preview:
+        frames = write_preview(result, args.preview, body=args.body)
+        print(f"wrote {args.preview} (frames {', '.join(str(int(result.frames[f])) for f in frames)})")
+    if args.blend:
+        try:
+            from ..blender import headless
+        except ImportError as exc:
+            print(f"note: Blender output is not available here ({exc}); the .npz result can be imported in "
+                  f"Blender with the NoiseTail add-on. {args.blend} was not written.", file=sys.stderr)
+        else:
+            headless.write_blend(result, args.blend, take=take, body=args.body, layout_name=result.layout_name,
+                                 report=result.report)
+            print(f"wrote {args.blend}")
+    return 130 if result.report.get("interrupted") else 0

@@ -1,0 +1,145 @@
+"""ONNX export (training/export.py), run-time inference (core/infer) and the bench CLI (core/bench)."""
+
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from noisetail_addon.core import render
+from noisetail_addon.core.body import load_body
+from noisetail_addon.core.infer import LandmarkModel, ModelFormatError, pad_clouds
+from training.export import (
+    INPUT_NAME, METADATA_KEYS, OUTPUT_NAMES, export_model, parity_error, quantize, write_model_card,
+)
+from training.models import ExportWrapper, ModelSpec, build_model, model_config
+from training.train import resolve_layout
+
+
+def randomized_net(layout, name="tiny", seed=0):
+    """A model with random weights *and* random batch-norm statistics (so folding is exercised)."""
+    torch.manual_seed(seed)
+    net = build_model(ModelSpec(model_config(name), layout.landmark_labels, layout.num_markers, layout.name))
+    gen = torch.Generator().manual_seed(seed)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.rand(m.running_mean.shape, generator=gen) * 0.2 - 0.1)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=gen) + 0.5)
+            m.weight.data.copy_(torch.rand(m.weight.shape, generator=gen) + 0.5)
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body()
+
+
+@pytest.fixture(scope="module")
+def layout(body):
+    return resolve_layout("cmu41", body)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, layout):
+    net = randomized_net(layout)
+    path = export_model(net, tmp_path_factory.mktemp("onnx") / "tiny.onnx",
+                        training={"config": "test", "corpus": None, "samples_seen": 0})
+    return net, path
+
+
+def test_parity_torch_vs_onnxruntime(exported):
+    net, path = exported
+    assert parity_error(net, path, batch=3) <= 1e-4
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for batch in (1, 5):  # dynamic batch
+        depth = np.random.default_rng(batch).random((batch, 2, 32, 32), dtype=np.float32)
+        lm, sg = session.run(list(OUTPUT_NAMES), {INPUT_NAME: depth})
+        with torch.no_grad():
+            ref_lm, ref_sg = ExportWrapper(net)(torch.as_tensor(depth))
+        assert lm.shape == (batch, net.spec.num_landmarks, 3)
+        assert np.abs(lm - ref_lm.numpy()).max() <= 1e-4 and np.abs(sg - ref_sg.numpy()).max() <= 1e-4
+
+
+def test_graph_contents_and_metadata(exported, layout):
+    _, path = exported
+    model = onnx.load(str(path))
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    ops = {n.op_type for n in model.graph.node}
+    assert {"Softmax", "ReduceSum", "Conv", "Resize"} <= ops  # softmax / centre of mass / fusion in-graph
+    props = {p.key: p.value for p in model.metadata_props}
+    assert set(METADATA_KEYS) <= set(props)
+    assert json.loads(props["noisetail.landmark_labels"]) == layout.landmark_labels
+    assert int(props["noisetail.num_markers"]) == layout.num_markers
+    assert int(props["noisetail.resolution"]) == 32
+    assert json.loads(props["noisetail.normalization"])["fill"] == render.FILL
+    assert json.loads(props["noisetail.training"])["config"] == "test"
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    assert dims[0].dim_param == "batch" and [d.dim_value for d in dims[1:]] == [2, 32, 32]
+
+
+def test_landmark_model_matches_the_torch_pipeline(exported, layout):
+    net, path = exported
+    rng = np.random.default_rng(3)
+    clouds = [rng.normal(0, 0.4, (n, 3)) + [0, 1, 0] for n in (30, 41, 12)]
+    lm = LandmarkModel(path, threads=1, batch_size=2)
+    assert lm.labels == layout.landmark_labels and lm.num_markers == layout.num_markers
+    est = lm.predict(clouds)
+    assert est.positions.shape == (3, len(layout.landmark_labels), 3)
+    assert est.markers.shape[1] == layout.num_markers and est.joints.shape[1] == len(layout.joints)
+    assert ((est.confidence > 0) & (est.confidence <= 1)).all()
+    padded, _ = pad_clouds(clouds)
+    depth, params = render.render_input(padded, None, render.RenderConfig(32))
+    with torch.no_grad():
+        ref_norm, ref_sigma = ExportWrapper(net)(torch.as_tensor(depth))
+    ref = params.invert(ref_norm.numpy().astype(np.float64))
+    assert np.abs(est.positions - ref).max() <= 1e-4 * params.scale.max()
+    assert np.allclose(est.sigma, ref_sigma.numpy() * params.scale[:, None, None], atol=1e-5)
+    one = lm.predict_frame(clouds[1])
+    assert np.allclose(one.positions[0], est.positions[1], atol=1e-6)
+
+
+def test_model_with_other_normalization_is_refused(exported, tmp_path):
+    _, path = exported
+    model = onnx.load(str(path))
+    for p in model.metadata_props:
+        if p.key == "noisetail.normalization":
+            data = json.loads(p.value)
+            data["fill"] = 0.5
+            p.value = json.dumps(data)
+    bad = tmp_path / "bad.onnx"
+    onnx.save(model, str(bad))
+    with pytest.raises(ModelFormatError, match="fill"):
+        LandmarkModel(bad, threads=1)
+
+
+def test_dynamic_int8_quantization_keeps_metadata(exported, tmp_path):
+    net, path = exported
+    q = quantize(path, tmp_path / "q.onnx", "dynamic")
+    lm = LandmarkModel(q, threads=1)
+    assert lm.metadata.quantization == "dynamic"
+    out = lm.predict([np.random.default_rng(0).normal(0, 0.4, (40, 3))])
+    assert np.isfinite(out.positions).all()
+
+
+def test_bench_cli_and_model_card(exported, tmp_path, capsys):
+    from noisetail_addon.core.bench import add_bench_parser
+    import argparse
+
+    _, path = exported
+    parser = argparse.ArgumentParser()
+    add_bench_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["bench", "--model", str(path), "--json", str(tmp_path / "b.json"), "--frames", "10",
+                              "--batch", "8", "--threads", "1"])
+    assert args.run(args) == 0
+    report = json.loads((tmp_path / "b.json").read_text())
+    for key in ("latency_batch1_ms", "ort_batch1_ms", "throughput"):
+        assert key in report
+    assert report["latency_batch1_ms"]["p99"] >= report["latency_batch1_ms"]["median"] > 0
+    assert report["throughput"]["batch"] == 8 and report["throughput"]["frames_per_s"] > 0
+    net, _ = exported
+    card = write_model_card(tmp_path / "card.md", net.spec, {"config": "test", "wall_time_s": 10.0}, "tiny.onnx",
+                            bench=report)
+    text = card.read_text()
+    assert "mocap.cs.cmu.edu" in text and "NSF EIA-0196217" in text and "$" not in text.split("## Limitations")[0]

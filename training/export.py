@@ -1,0 +1,326 @@
+"""Checkpoint -> ONNX landmark model with its metadata.
+
+    python -m training.export --checkpoint C.pt --out M.onnx [--opset 17] [--card MODEL_CARD.md]
+                              [--quantize {none,dynamic,static}]
+
+The graph (opset >= 17, dynamic batch) contains the whole network side of the solver: the two
+views flattened into the batch, the UNet, the spatial softmax, centre of mass and fusion.
+
+    input   depth            (B, 2, R, R) float32  normalized depth maps, views in
+                                                   ``core.render.VIEW_NAMES`` order ("xy", "yz")
+    output  landmarks_norm   (B, L, 3)    float32  landmarks in the normalized cube
+            sigma_norm       (B, L, 3)    float32  heatmap spread per axis (a sigma estimate)
+
+Denormalization stays outside the graph, in numpy at run time
+(``core.render.NormalizationParams.invert``: world = (n - 0.5) * scale + centre; a sigma scales by
+``scale``), because the normalization is computed from the raw cloud by the same numpy code before
+the graph runs. ``core.infer.LandmarkModel`` does all of it.
+
+Metadata (``metadata_props``, every value a string, JSON where structured): see ``METADATA_KEYS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import platform
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from noisetail_addon import __version__
+from noisetail_addon.core import render
+from training.models import ExportWrapper, LandmarkNet, ModelSpec, build_model, gflops
+
+MODEL_FORMAT = "noisetail-landmarks-1"
+DEFAULT_OPSET = 17
+INPUT_NAME = "depth"
+OUTPUT_NAMES = ("landmarks_norm", "sigma_norm")
+METADATA_KEYS = (
+    "noisetail.format",           # MODEL_FORMAT
+    "noisetail.version",          # NoiseTail version that exported it
+    "noisetail.layout",           # layout name (core.layouts)
+    "noisetail.landmark_labels",  # JSON list: markers then joints
+    "noisetail.num_markers",      # landmarks [0, num_markers) are markers
+    "noisetail.resolution",       # R
+    "noisetail.render",           # JSON: resolution, splat_radius (px) of core.render.RenderConfig
+    "noisetail.normalization",    # JSON: the core.render.normalize constants and view axes
+    "noisetail.model",            # JSON: UNetConfig
+    "noisetail.training",         # JSON: training data, config, epochs, wall time, machine, metrics
+    "noisetail.io",               # JSON: input/output names and units
+)
+
+
+def normalization_constants() -> dict:
+    """The input contract a model was trained with (checked by ``core.infer`` at load time)."""
+    return {"fill": render.FILL, "robust_quantile": render.ROBUST_QUANTILE, "outlier_gate_m": render.OUTLIER_GATE,
+            "min_scale_m": render.MIN_SCALE, "cube_centre": render.CUBE_CENTRE, "median": render.MEDIAN,
+            "view_names": list(render.VIEW_NAMES), "view_axes": [[list(a) for a in v] for v in render.VIEW_AXES],
+            "empty_depth": render.EMPTY_DEPTH, "pixel_centre": render.PIXEL_CENTRE}
+
+
+def build_metadata(spec: ModelSpec, training: dict | None = None, render_config: render.RenderConfig | None = None
+                   ) -> dict[str, str]:
+    rc = render_config or render.RenderConfig(resolution=spec.config.resolution)
+    if rc.resolution != spec.config.resolution:
+        raise ValueError(f"render resolution {rc.resolution} != model resolution {spec.config.resolution}")
+    io_doc = {"input": {INPUT_NAME: "(B, 2, R, R) float32 normalized depth, views " + ",".join(render.VIEW_NAMES)},
+              "outputs": {OUTPUT_NAMES[0]: "(B, L, 3) normalized cube coordinates",
+                          OUTPUT_NAMES[1]: "(B, L, 3) heatmap standard deviation per axis, normalized units"},
+              "denormalize": "world = (landmarks_norm - cube_centre) * scale + centre; sigma_world = sigma_norm * scale",
+              "gflop": round(gflops(spec.config, spec.num_landmarks), 4)}
+    return {
+        "noisetail.format": MODEL_FORMAT,
+        "noisetail.version": __version__,
+        "noisetail.layout": spec.layout,
+        "noisetail.landmark_labels": json.dumps(list(spec.landmark_labels)),
+        "noisetail.num_markers": str(int(spec.num_markers)),
+        "noisetail.resolution": str(int(spec.config.resolution)),
+        "noisetail.render": json.dumps({"resolution": rc.resolution, "splat_radius": rc.radius}),
+        "noisetail.normalization": json.dumps(normalization_constants()),
+        "noisetail.model": json.dumps(spec.config.to_dict()),
+        "noisetail.training": json.dumps(training or {}),
+        "noisetail.io": json.dumps(io_doc),
+    }
+
+
+def onnx_bytes(net: LandmarkNet, opset: int = DEFAULT_OPSET, batch: int = 1) -> bytes:
+    """The traced graph (TorchScript exporter: torch 2.13's dynamo exporter needs onnxscript, and
+    this graph has no control flow), batch dimension dynamic."""
+    wrapper = ExportWrapper(net).eval()
+    res = net.config.resolution
+    example = torch.zeros(batch, render.NUM_VIEWS, res, res)
+    buffer = io.BytesIO()
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # the legacy-exporter deprecation notice, tracer warnings
+        torch.onnx.export(wrapper, (example,), buffer, dynamo=False, opset_version=opset, input_names=[INPUT_NAME],
+                          output_names=list(OUTPUT_NAMES), do_constant_folding=True,
+                          dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAMES[0]: {0: "batch"},
+                                        OUTPUT_NAMES[1]: {0: "batch"}})
+    return buffer.getvalue()
+
+
+def with_metadata(model_bytes: bytes, metadata: dict[str, str]) -> bytes:
+    import onnx
+
+    model = onnx.load_from_string(model_bytes)
+    del model.metadata_props[:]
+    for key, value in metadata.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, str(value)
+    model.producer_name = "noisetail"
+    model.producer_version = __version__
+    model.doc_string = __doc__.split("\n\n")[2].strip() if __doc__ else ""
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+def export_model(net: LandmarkNet, out: str | Path, training: dict | None = None, opset: int = DEFAULT_OPSET,
+                 render_config: render.RenderConfig | None = None) -> Path:
+    if opset < 17:
+        raise ValueError("opset >= 17 required")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    was_training = net.training
+    net.eval()
+    try:
+        data = with_metadata(onnx_bytes(net, opset), build_metadata(net.spec, training, render_config))
+    finally:
+        net.train(was_training)
+    out.write_bytes(data)
+    return out
+
+
+def quantize(src: str | Path, dst: str | Path, mode: str = "dynamic", calibration: np.ndarray | None = None) -> Path:
+    """int8 copies of an exported model (ONNX Runtime quantization; metadata kept).
+
+    ``dynamic``: int8 weights, activations quantized at run time. ``static``: QDQ int8 weights and
+    activations with ranges from ``calibration`` depth maps (N, 2, R, R)."""
+    import onnx
+    from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    src, dst = Path(src), Path(dst)
+    pre = dst.with_suffix(".pre.onnx")
+    quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+    try:
+        if mode == "dynamic":
+            quantize_dynamic(str(pre), str(dst), weight_type=QuantType.QInt8)
+        elif mode == "static":
+            if calibration is None:
+                raise ValueError("static quantization needs calibration depth maps")
+            quantize_static(str(pre), str(dst), _CalibrationReader(calibration), quant_format=QuantFormat.QDQ,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                            # keep the softmax/centre-of-mass tail in float: it is where the sub-pixel accuracy is
+                            nodes_to_exclude=_tail_nodes(pre))
+        else:
+            raise ValueError(f"unknown quantization mode '{mode}'")
+    finally:
+        pre.unlink(missing_ok=True)
+    original, quantized = onnx.load(str(src)), onnx.load(str(dst))
+    del quantized.metadata_props[:]
+    for entry in original.metadata_props:
+        quantized.metadata_props.add(key=entry.key, value=entry.value)
+    quantized.metadata_props.add(key="noisetail.quantization", value=mode)
+    onnx.save(quantized, str(dst))
+    return dst
+
+
+def _tail_nodes(path: Path) -> list[str]:
+    """Names of every node after the last convolution (softmax, centre of mass, fusion)."""
+    import onnx
+
+    nodes = list(onnx.load(str(path)).graph.node)
+    last_conv = max(i for i, n in enumerate(nodes) if n.op_type == "Conv")
+    return [n.name for n in nodes[last_conv + 1:]]
+
+
+class _CalibrationReader:
+    def __init__(self, depth: np.ndarray, batch: int = 8):
+        self.batches = [depth[i:i + batch].astype(np.float32) for i in range(0, len(depth), batch)]
+        self.index = 0
+
+    def get_next(self):
+        if self.index >= len(self.batches):
+            return None
+        self.index += 1
+        return {INPUT_NAME: self.batches[self.index - 1]}
+
+    def rewind(self):
+        self.index = 0
+
+
+def machine_description() -> str:
+    import os
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{cpu}, {os.cpu_count()} CPU threads, {gpu}, torch {torch.__version__}"
+
+
+def load_checkpoint_model(path: str | Path, use_best: bool = True) -> tuple[LandmarkNet, dict]:
+    """A checkpoint written by ``training.train`` -> (network in eval mode, checkpoint dict)."""
+    ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
+    spec = ModelSpec.from_dict(ckpt["model_spec"])
+    net = build_model(spec)
+    net.load_state_dict(ckpt["model"])
+    return net.eval(), ckpt
+
+
+def training_summary(ckpt: dict) -> dict:
+    """The "noisetail.training" metadata from a checkpoint's record."""
+    record = dict(ckpt.get("summary", {}))
+    record.setdefault("config", ckpt.get("config", {}).get("name"))
+    record.setdefault("samples_seen", int(ckpt.get("samples_seen", 0)))
+    return record
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m training.export", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True, help="checkpoint from training.train (best.pt or last.pt)")
+    parser.add_argument("--out", required=True, help="output .onnx")
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET)
+    parser.add_argument("--card", default=None, help="also write a model card (Markdown) here")
+    parser.add_argument("--eval-json", action="append", default=[],
+                        help="training.evaluate report(s) to put in the card (one per noise preset)")
+    parser.add_argument("--bench-json", default=None, help="noisetail_addon bench report for the card")
+    parser.add_argument("--no-check", action="store_true", help="skip the torch vs ONNX Runtime parity check")
+    args = parser.parse_args(argv)
+    net, ckpt = load_checkpoint_model(args.checkpoint)
+    summary = training_summary(ckpt)
+    out = export_model(net, args.out, training=summary, opset=args.opset)
+    if not args.no_check:
+        error = parity_error(net, out)
+        print(f"torch vs ONNX Runtime: max |diff| {error:.2e} (normalized units)")
+        if error > 1e-4:
+            print("error: parity check failed", file=sys.stderr)
+            return 1
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    if args.card:
+        evals = [json.loads(Path(p).read_text()) for p in args.eval_json]
+        bench = json.loads(Path(args.bench_json).read_text()) if args.bench_json else None
+        write_model_card(args.card, net.spec, summary, model_file=out.name, evaluations=evals, bench=bench,
+                         opset=args.opset)
+        print(f"wrote {args.card}")
+    return 0
+
+
+CARD_TEMPLATE = Path(__file__).resolve().parents[1] / "noisetail_addon" / "assets" / "models" / "MODEL_CARD_TEMPLATE.md"
+
+
+def _metrics_table(evaluations: list[dict]) -> str:
+    if not evaluations:
+        return "(not evaluated yet: run `python -m training.evaluate --model M.onnx --bench DIR --json E.json` per noise " \
+               "preset and pass `--eval-json E.json` to the export)"
+    rows = ["| benchmark | preset | frames | group | RMSE mm | JPE mm | PCK1 % | PCK3 % | PCK7 % | rmse3 |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for ev in evaluations:
+        for group in ("markers", "joints", "all"):
+            if group in ev:
+                m = ev[group]
+                rows.append(f"| {Path(ev.get('bench', '')).name} | {ev.get('preset')} | {ev.get('frames')} | {group} | "
+                            f"{m['rmse_mm']:.1f} | {m['jpe_mm']:.1f} | {100 * m['pck1']:.1f} | {100 * m['pck3']:.1f} | "
+                            f"{100 * m['pck7']:.1f} | {m['rmse3']:.1f} |")
+    return "\n".join(rows)
+
+
+def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, evaluations: list[dict] | None = None,
+                     bench: dict | None = None, opset: int = DEFAULT_OPSET, quantization: str = "none") -> Path:
+    """Fill ``assets/models/MODEL_CARD_TEMPLATE.md`` from a checkpoint summary and evaluation reports."""
+    from string import Template
+
+    cfg = spec.config
+    wall = summary.get("wall_time_s")
+    speed = "(run `python -m noisetail_addon bench --model M.onnx --json B.json` and pass `--bench-json B.json`)"
+    if bench:
+        lat, thr = bench["latency_batch1_ms"], bench["throughput"]
+        speed = (f"Batch 1 (live): {lat['median']:.2f} ms median, {lat['p99']:.2f} ms p99 end to end with "
+                 f"{bench['threads']} ONNX Runtime threads on {bench['machine']['cpu']} (load average "
+                 f"{bench['machine']['load_average']}); batch {thr['batch']}: {thr['frames_per_s']:.0f} frames/s.")
+    best = summary.get("best", {}) or {}
+    values = {
+        "model_file": model_file, "num_landmarks": spec.num_landmarks, "layout": spec.layout,
+        "num_markers": spec.num_markers, "num_joints": spec.num_landmarks - spec.num_markers, "opset": opset,
+        "version": __version__, "resolution": cfg.resolution, "widths": "-".join(map(str, cfg.widths)),
+        "decoder": "-".join(map(str, cfg.decoder)) + f" ({cfg.decoder_convs} conv/block)",
+        "norm_order": cfg.norm_order, "gflop": f"{gflops(cfg, spec.num_landmarks):.3f}", "quantization": quantization,
+        "config": summary.get("config"), "corpus": summary.get("corpus") or "random poses (no corpus)",
+        "preset": summary.get("preset"), "samples_seen": summary.get("samples_seen"),
+        "epochs": f"{summary.get('epochs', 0):.2f}", "epoch_samples": summary.get("epoch_samples", "?"),
+        "wall_time": f"{wall / 3600:.2f} h ({wall:.0f} s)" if isinstance(wall, (int, float)) else "?",
+        "machine": summary.get("machine"), "val_set": summary.get("val_set"), "best_step": best.get("step"),
+        "metrics_table": _metrics_table(evaluations or []), "speed": speed,
+    }
+    text = Template(CARD_TEMPLATE.read_text()).safe_substitute(values)
+    Path(path).write_text(text)
+    return Path(path)
+
+
+def parity_error(net: LandmarkNet, path: str | Path, batch: int = 3, seed: int = 0) -> float:
+    """max |torch - ORT| over both outputs on random sparse depth maps (normalized units)."""
+    import onnxruntime as ort
+
+    gen = torch.Generator().manual_seed(seed)
+    res = net.config.resolution
+    depth = torch.rand(batch, render.NUM_VIEWS, res, res, generator=gen)
+    depth = depth * (torch.rand(depth.shape, generator=gen) < 0.05)  # sparse, like rendered markers
+    with torch.no_grad():
+        ref = ExportWrapper(net.eval())(depth)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = session.run(list(OUTPUT_NAMES), {INPUT_NAME: depth.numpy()})
+    return max(float(np.abs(g - r.numpy()).max()) for g, r in zip(got, ref))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
