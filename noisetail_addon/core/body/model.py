@@ -247,8 +247,10 @@ class BodyModel:
         if self.posedirs is not None and rot_local is not None:
             pose_feature = (rot_local[:, 1:] - np.eye(3)).reshape(rot_local.shape[0], -1)
             rest_points = rest_points + np.einsum("vcp,bp->bvc", self.posedirs[vertex_ids], pose_feature)
-        blended = np.einsum("vj,bjrc->bvrc", self.weights[vertex_ids], skin)  # (B, K, 3, 4)
-        return np.einsum("bvrc,bvc->bvr", blended[..., :3], rest_points) + blended[..., 3]
+        batch, num_joints = skin.shape[:2]
+        # Blend the 3x4 transforms with one BLAS product (K, J) @ (J, 12) per frame.
+        blended = np.matmul(self.weights[vertex_ids], skin.reshape(batch, num_joints, 12)).reshape(batch, -1, 3, 4)
+        return (blended[..., :3] @ rest_points[..., None])[..., 0] + blended[..., 3]
 
     # ------------------------------------------------------------------ surface
     def vertex_faces(self) -> tuple[np.ndarray, np.ndarray]:
