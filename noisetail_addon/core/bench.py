@@ -63,7 +63,7 @@ def _stats_ms(times: list[float]) -> dict:
 
 
 def run_bench(model_path: str | Path | None = None, threads: int = DEFAULT_THREADS, frames: int = DEFAULT_FRAMES,
-              batch: int = DEFAULT_BATCH, throughput_rounds: int = 5, spinning: bool = True, seed: int = 0) -> dict:
+              batch: int = DEFAULT_BATCH, throughput_rounds: int = 5, spinning: bool = False, seed: int = 0) -> dict:
     path = Path(model_path) if model_path else default_model_path()
     model = LandmarkModel(path, threads=threads, batch_size=batch, spinning=spinning)
     clouds = bench_clouds(model, max(frames, batch), seed)
@@ -121,7 +121,8 @@ def format_report(report: dict) -> str:
     return "\n".join([
         f"model       {report['model']} ({report['layout']}, {report['landmarks']} landmarks, "
         f"{report['resolution']}^2, {report['gflop']} GFLOP, quantization {report['quantization']})",
-        f"threads     {report['threads']}   load average {report['machine']['load_average']}",
+        f"threads     {report['threads']} (spinning {'on' if report['spinning'] else 'off'})   load average "
+        f"{[round(x, 2) for x in report['machine']['load_average'] or []]}",
         f"batch 1     {lat['median']:.2f} ms median, {lat['p99']:.2f} ms p99 (end to end, {report['frames']} frames)",
         f"  of which  ONNX Runtime {ort['median']:.2f} ms median / {ort['p99']:.2f} p99; "
         f"normalize + render {prep['median']:.2f} ms median",
@@ -131,7 +132,7 @@ def format_report(report: dict) -> str:
 
 def _run_cli(args) -> int:
     report = run_bench(args.model, threads=args.threads, frames=args.frames, batch=args.batch,
-                       spinning=not args.no_spinning)
+                       spinning=args.spinning)
     print(format_report(report))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
@@ -147,5 +148,5 @@ def add_bench_parser(subcommands) -> None:
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="ONNX Runtime threads")
     parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="batch-1 frames to time")
     parser.add_argument("--batch", type=int, default=DEFAULT_BATCH, help="batch size for throughput")
-    parser.add_argument("--no-spinning", action="store_true", help="ORT threads sleep when idle (busy machines)")
+    parser.add_argument("--spinning", action="store_true", help="ORT threads busy-wait between ops (idle machines)")
     parser.set_defaults(run=_run_cli)

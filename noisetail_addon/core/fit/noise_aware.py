@@ -251,19 +251,23 @@ class BodyFitter:
         rows = np.arange(batch)
         size = 3 * self.body.num_joints + 3
         nb = self.num_betas
-        lam = 2 * options.shape_weight
+        # The shape prior counts once per frame the shared shape explains: counted once for the
+        # whole take it is swamped by the data term and beta drifts to implausible bodies
+        # (|beta| ~ 20 on CMU 01_01), absorbing marker-placement error.
+        per_frame = 2 * options.shape_weight
+        lam = per_frame * batch
         damping = options.initial_damping
 
         def total(ev, betas):
-            return ev.total.sum() + options.shape_weight * betas @ betas
+            return ev.total.sum() + batch * options.shape_weight * betas @ betas
 
         ev = problem.evaluate(rows, state)
         energy = total(ev, state.betas[0])
         for iteration in range(1, iterations + 1):
             hessian, gradient = problem.system(rows, state, ev, {"pose", "trans", "shape"})
             # system() adds the shape prior per frame: keep it once, for the shared beta.
-            hessian[:, size:, size:] -= lam * np.eye(nb)
-            gradient[:, size:] -= lam * state.betas
+            hessian[:, size:, size:] -= per_frame * np.eye(nb)
+            gradient[:, size:] -= per_frame * state.betas
             improved = False
             while damping < options.max_damping:
                 diag = np.einsum("bii->bi", hessian)

@@ -159,11 +159,13 @@ def pad_clouds(clouds) -> tuple[np.ndarray, np.ndarray | None]:
 
 class LandmarkModel:
     """An ONNX landmark model and its input contract. ``threads``: ONNX Runtime intra-op threads;
-    ``spinning``: let idle ORT threads spin (lowest latency on free cores; turn off on busy
-    machines); ``batch_size``: frames per ORT call in ``predict``."""
+    ``spinning``: let idle ORT threads busy-wait between ops. Off by default: on a machine where
+    anything else runs (Blender's UI, a capture stream) spinning threads fight it for the cores --
+    measured on 2 busy cores, batch 1: 9.1 ms median / 18 ms p99 without, 19 ms / 156 ms with. On
+    idle cores spinning saves a little latency. ``batch_size``: frames per ORT call in ``predict``."""
 
     def __init__(self, path: str | Path | None = None, threads: int = 2, batch_size: int = DEFAULT_BATCH,
-                 spinning: bool = True, providers: list[str] | None = None):
+                 spinning: bool = False, providers: list[str] | None = None):
         import onnxruntime as ort
 
         self.path = Path(path) if path is not None else default_model_path()
