@@ -287,7 +287,8 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
         lat, thr = bench["latency_batch1_ms"], bench["throughput"]
         speed = (f"Batch 1 (live): {lat['median']:.2f} ms median, {lat['p99']:.2f} ms p99 end to end with "
                  f"{bench['threads']} ONNX Runtime threads on {bench['machine']['cpu']} (load average "
-                 f"{bench['machine']['load_average']}); batch {thr['batch']}: {thr['frames_per_s']:.0f} frames/s.")
+                 f"{[round(x, 1) for x in bench['machine']['load_average'] or []]}); batch {thr['batch']}: "
+                 f"{thr['frames_per_s']:.0f} frames/s.")
     best = summary.get("best", {}) or {}
     values = {
         "model_file": model_file, "num_landmarks": spec.num_landmarks, "layout": spec.layout,

@@ -11,8 +11,14 @@ Loss (paper, Eq. 3 and the supplement's Eq. 1), per sample, summed over landmark
 
 with the JS divergence of each landmark averaged over the two views and ``rho`` the sample's weight
 (``SynthBatch.weights``: 1 today; the balancing issue will plug relevance weights in there), the
-batch loss the mean over samples. Adam, lr 2e-4 x 0.95 every 4 epochs, batch 16, fixed seed; an
-"epoch" is ``epoch_samples`` synthetic samples (all in ``training/configs``).
+batch loss the mean over samples. Adam, lr 2e-4 x 0.95 every 4 epochs, batch 16, fixed seed (the
+``paper`` config; ``cpu_default`` uses lr 1e-3, see ``training/models/README.md``); an "epoch" is
+``epoch_samples`` synthetic samples (all in ``training/configs``).
+
+The shipped CPU model (about 2 hours on 2 cores, resumable: rerun the same command with --resume):
+
+    python -m training.data benchset --corpus CORPUS --out VAL --noise paper --frames 1000 --split val
+    python -m training.train --config cpu_default --out RUN --corpus CORPUS --val-bench VAL --resume
 
 Samples come from a pluggable source (``SAMPLE_SOURCES``; "synth" wraps ``training.synth.Synthesizer``):
 anything with ``sample(batch_size) -> SynthBatch``, ``state_dict()`` and ``load_state_dict()``.
