@@ -109,6 +109,12 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def orthonormalize(rot: np.ndarray) -> np.ndarray:
+    """One Newton step of the polar decomposition, R <- (3 R - R R^T R) / 2: rounding errors of
+    repeated updates (a take warm-starts every frame from the last) otherwise compound."""
+    return 1.5 * rot - 0.5 * (rot @ np.swapaxes(rot, -1, -2) @ rot)
+
+
 def as_rotation_matrices(pose: np.ndarray, num_joints: int) -> np.ndarray:
     """Accept pose as (B, J, 3) axis-angle, (B, J*3) flat axis-angle or (B, J, 3, 3) matrices."""
     pose = np.asarray(pose, dtype=np.float64)

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..body.model import BodyModel
 from ..layouts.landmarks import LandmarkResult, LayoutLandmarks
-from ..rotations import axis_angle_to_matrix
+from ..rotations import axis_angle_to_matrix, orthonormalize
 
 
 def subtree_matrix(parents: np.ndarray) -> np.ndarray:
@@ -121,4 +121,5 @@ def update_local_rotations(body: BodyModel, rot_local: np.ndarray, rot_world: np
     parent_world = rot_world[:, np.maximum(body.parents, 0)]
     parent_world[:, 0] = np.eye(3)
     conj = np.swapaxes(parent_world, -1, -2) @ increments @ parent_world
-    return conj @ rot_local
+    # Re-orthonormalised: chains of warm-started updates otherwise drift off SO(3).
+    return orthonormalize(conj @ rot_local)

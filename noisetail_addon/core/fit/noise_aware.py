@@ -51,12 +51,6 @@ SOLVERS = ("lm", "lbfgs")
 MIN_CONFIDENCE = 0.05
 
 
-def orthonormalize(rot: np.ndarray) -> np.ndarray:
-    """One Newton step of the polar decomposition, R <- (3 R - R R^T R) / 2: rounding errors of
-    repeated updates (a take warm-starts every frame from the last) otherwise compound."""
-    return 1.5 * rot - 0.5 * (rot @ np.swapaxes(rot, -1, -2) @ rot)
-
-
 @dataclass
 class FitOptions:
     method: str = "noise_aware"
@@ -539,7 +533,7 @@ class _Problem:
         num_joints = f.body.num_joints
         n = len(rows)
         omega = step[:, :3 * num_joints].reshape(n, num_joints, 3)
-        rot = orthonormalize(update_local_rotations(f.body, state.rot[rows], ev.result.body.rotations, omega))
+        rot = update_local_rotations(f.body, state.rot[rows], ev.result.body.rotations, omega)
         trans, betas = state.trans[rows], state.betas[rows]
         k = 3 * num_joints
         if "trans" in free:
