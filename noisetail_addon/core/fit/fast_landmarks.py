@@ -2,14 +2,12 @@
 
 Same numbers (tested against ``LayoutLandmarks``), but: blended skinning of the support vertices
 is one matrix product instead of an einsum contraction, the shaped rest points are cached for the
-last shape (a take's frames share one), and marker normals are summed over their incident faces
-with a sparse incidence matrix instead of ``np.add.at`` over the whole support.
+last shape (a take's frames share one), and it builds its pose and shape Jacobians once.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy import sparse
 
 from ..layouts.landmarks import LandmarkResult, LayoutLandmarks
 from ..rotations import as_rotation_matrices
@@ -27,9 +25,6 @@ class FastLandmarks:
         self.layout = lm.layout
         self.support_weights = body.weights[lm.support_vertices]  # (S, J)
         self.marker_weights = body.weights[lm.marker_vertices]
-        faces = lm.support_faces
-        incidence = (faces[None, :, :] == lm.marker_in_support[:, None, None]).any(-1)
-        self.incidence = sparse.csr_matrix(incidence.astype(np.float64))
         self.posedirs = None if body.posedirs is None else body.posedirs[lm.support_vertices].reshape(-1, body.posedirs.shape[-1])
         self.has_offsets = bool(np.any(lm.offsets))
         self._cache_key = None
@@ -89,12 +84,7 @@ class FastLandmarks:
         out.vertices = vertices
         out.vertex_ids = lm.support_vertices
 
-        faces = lm.support_faces
-        cross = np.cross(vertices[:, faces[:, 1]] - vertices[:, faces[:, 0]],
-                         vertices[:, faces[:, 2]] - vertices[:, faces[:, 0]])  # (B, F, 3)
-        normal = (self.incidence @ cross.transpose(1, 0, 2).reshape(faces.shape[0], -1)).reshape(-1, batch, 3)
-        normal = normal.transpose(1, 0, 2)
-        normals = normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+        normals = lm.marker_normals(vertices)
         markers = vertices[:, lm.marker_in_support] + lm.distances[None, :, None] * normals
         if self.has_offsets:
             blended_rot = blended[:, lm.marker_in_support, :, :3]

@@ -44,9 +44,6 @@ class LandmarkJacobian:
         self.subtree = subtree_matrix(body.parents).astype(np.float64)  # (J, J)
         self.marker_weights = body.weights[landmarks.marker_vertices]  # (M, J)
         self.support_weights = body.weights[landmarks.support_vertices]  # (S, J)
-        faces = landmarks.support_faces
-        # incidence[m, f]: face f (local) touches marker m's vertex.
-        self.incidence = (faces[None, :, :] == landmarks.marker_in_support[:, None, None]).any(-1).astype(np.float64)
         self.num_params = 3 * body.num_joints + 3
 
     def _levers(self, skin, rest_points, point_weights, joints):
@@ -80,10 +77,8 @@ class LandmarkJacobian:
         lever2 = support_levers[:, faces[:, 2]] - support_levers[:, faces[:, 0]]
         d_face = np.stack([np.cross(_axis_cross(a, lever1), e2) + np.cross(e1, _axis_cross(a, lever2))
                            for a in range(3)], axis=3)  # (B, F, J, 3 axes, 3 coords)
-        num_faces = faces.shape[0]
-        d_normal = np.matmul(self.incidence, d_face.reshape(batch, num_faces, -1)).reshape(
-            batch, -1, num_joints, 3, 3)  # (B, M, J, a, c)
-        normal = np.matmul(self.incidence, np.cross(e1[:, :, 0], e2[:, :, 0]))  # (B, M, 3)
+        d_normal = lm.sum_over_marker_faces(d_face)  # (B, M, J, a, c)
+        normal = lm.sum_over_marker_faces(np.cross(e1[:, :, 0], e2[:, :, 0]))  # (B, M, 3)
         length = np.linalg.norm(normal, axis=-1)
         unit = normal / length[..., None]
         along = np.einsum("bmjac,bmc->bmja", d_normal, unit)

@@ -48,8 +48,7 @@ class SparseLandmarkJacobian:
         faces = lm.support_faces
         num_support = len(lm.support_vertices)
         num_markers = len(lm.marker_vertices)
-        self.incidence = (faces[None, :, :] == lm.marker_in_support[:, None, None]).any(-1)  # (M, F)
-        self.incidence_matrix = sparse.csr_matrix(self.incidence.astype(np.float64))
+        self.incidence = lm.marker_faces  # (M, F)
 
         # Points: support vertices, then marker base points (vertex + offset, the vertex's weights).
         point_weights = np.concatenate([body.weights[lm.support_vertices], body.weights[lm.marker_vertices]])
@@ -159,8 +158,7 @@ class SparseLandmarkJacobian:
         faces = lm.support_faces
         e1_all = posed[:, faces[:, 1]] - posed[:, faces[:, 0]]
         e2_all = posed[:, faces[:, 2]] - posed[:, faces[:, 0]]
-        normal = (self.incidence_matrix @ np.cross(e1_all, e2_all).transpose(1, 0, 2).reshape(faces.shape[0], -1))
-        normal = normal.reshape(-1, batch, 3).transpose(1, 0, 2)  # (B, M, 3)
+        normal = lm.sum_over_marker_faces(np.cross(e1_all, e2_all))  # (B, M, 3)
         length = np.linalg.norm(normal, axis=-1)
         unit = normal / length[..., None]
 
@@ -330,8 +328,6 @@ class ShapeJacobian:
         body = lm.body
         self.support_shapedirs = body.shapedirs[lm.support_vertices]  # (S, 3, NB)
         self.support_weights = body.weights[lm.support_vertices]  # (S, J)
-        self.incidence_matrix = sparse.csr_matrix(
-            (lm.support_faces[None, :, :] == lm.marker_in_support[:, None, None]).any(-1).astype(np.float64))
         self.num_params = body.num_betas
 
     def joint_derivatives(self, rotations: np.ndarray) -> np.ndarray:
@@ -366,11 +362,8 @@ class ShapeJacobian:
         de1 = d_vertices[:, faces[:, 1]] - d_vertices[:, faces[:, 0]]  # (B, F, 3, NB)
         de2 = d_vertices[:, faces[:, 2]] - d_vertices[:, faces[:, 0]]
         d_cross = _cross3(de1, e2[..., None]) + _cross3(e1[..., None], de2)  # (B, F, 3, NB)
-        num_faces = e1.shape[1]
-        normal = self.incidence_matrix @ np.cross(e1, e2).transpose(1, 0, 2).reshape(num_faces, -1)
-        normal = normal.reshape(-1, batch, 3).transpose(1, 0, 2)
-        d_normal = self.incidence_matrix @ d_cross.transpose(1, 0, 2, 3).reshape(num_faces, -1)
-        d_normal = d_normal.reshape(-1, batch, 3, nb).transpose(1, 0, 2, 3)  # (B, M, 3, NB)
+        normal = lm.sum_over_marker_faces(np.cross(e1, e2))
+        d_normal = lm.sum_over_marker_faces(d_cross)  # (B, M, 3, NB)
         length = np.linalg.norm(normal, axis=-1)
         unit = normal / length[..., None]
         d_unit = (d_normal - unit[..., None] * np.einsum("bmc,bmcn->bmn", unit, d_normal)[:, :, None]) / length[..., None, None]

@@ -5,8 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 
-from ..body.model import BodyModel, BodyOutput, vertex_normals
+from ..body.model import BodyModel, BodyOutput
 from .layout import Layout
 
 
@@ -30,6 +31,10 @@ class LayoutLandmarks:
         self.marker_vertices = layout.vertex_ids
         self.support_vertices, self.support_faces = body.normal_support(self.marker_vertices)
         self.marker_in_support = np.searchsorted(self.support_vertices, self.marker_vertices)
+        # marker_faces[m, f]: support face f touches marker m's vertex; a marker's normal (and its
+        # derivatives, in the fitters) is the sum over exactly these faces.
+        self.marker_faces = (self.support_faces[None] == self.marker_in_support[:, None, None]).any(-1)
+        self._marker_faces_matrix = sparse.csr_matrix(self.marker_faces.astype(np.float64))
         self.distances = layout.distances
         self.offsets = layout.offsets
         self.joint_ids = np.array([body.joint_index(name) for name in layout.joints], dtype=np.int64)
@@ -38,9 +43,27 @@ class LayoutLandmarks:
     def labels(self) -> list[str]:
         return self.layout.landmark_labels
 
+    def sum_over_marker_faces(self, per_face: np.ndarray) -> np.ndarray:
+        """(B, F, ...) values per support face -> (B, M, ...) sums over each marker's faces."""
+        batch, num_faces = per_face.shape[:2]
+        flat = per_face.transpose(1, 0, *range(2, per_face.ndim)).reshape(num_faces, -1)
+        summed = (self._marker_faces_matrix @ flat).reshape((-1, batch) + per_face.shape[2:])
+        return np.swapaxes(summed, 0, 1)
+
+    def face_cross(self, vertices: np.ndarray) -> np.ndarray:
+        """(B, F, 3) edge cross products (twice the area-weighted normals) of the support faces."""
+        faces = self.support_faces
+        return np.cross(vertices[:, faces[:, 1]] - vertices[:, faces[:, 0]],
+                        vertices[:, faces[:, 2]] - vertices[:, faces[:, 0]])
+
+    def marker_normals(self, support_vertices: np.ndarray) -> np.ndarray:
+        """(B, M, 3) area-weighted unit normals at the marker vertices from posed support vertices."""
+        normal = self.sum_over_marker_faces(self.face_cross(support_vertices))
+        return normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+
     def compute(self, betas=None, pose=None, trans=None) -> LandmarkResult:
         out = self.body.forward(betas, pose, trans, vertex_ids=self.support_vertices)
-        normals = vertex_normals(out.vertices, self.support_faces)[:, self.marker_in_support]
+        normals = self.marker_normals(out.vertices)
         markers = out.vertices[:, self.marker_in_support] + self.distances[None, :, None] * normals
         if np.any(self.offsets):
             blended_rot = np.einsum("mj,bjrc->bmrc", self.body.weights[self.marker_vertices], out.skinning[..., :3])
