@@ -4,6 +4,7 @@ files, preview, the CLI functions, and a labeled solve of the first frames of CM
 import argparse
 import json
 import threading
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -16,6 +17,8 @@ from noisetail_addon.core.fit.synthetic import model_noise, smooth_motion
 from noisetail_addon.core.io.take import MarkerTake
 from noisetail_addon.core.layouts import LayoutLandmarks, load_layout
 from noisetail_addon.core.pipeline import SolveError, SolveOptions, SolveResult, add_solve_parser, solve_take, write_preview
+
+EXAMPLE_C3D = Path(__file__).resolve().parents[1] / "noisetail_addon" / "assets" / "examples" / "cmu_01_01_10s.c3d"
 
 FAST = dict(shape_frames=10, lanes=4, warm_stage1=2, warm_stage2=3)
 
@@ -117,11 +120,22 @@ def _cli(argv):
     return args.run(args)
 
 
-def test_cli_refuses_without_model_or_labels(capsys, tmp_path):
-    assert _cli(["solve", str(tmp_path / "x.c3d")]) == 2
-    assert "--labeled" in capsys.readouterr().err
-    assert _cli(["evaluate-real", str(tmp_path / "x.c3d")]) == 2
-    assert "needs the landmark model" in capsys.readouterr().err
+def test_cli_names_a_bad_model_file(capsys, tmp_path):
+    assert _cli(["solve", str(tmp_path / "x.c3d"), "--model", str(tmp_path / "missing.onnx")]) == 2
+    assert "missing.onnx: landmark model not found" in capsys.readouterr().err
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    assert _cli(["evaluate-real", str(tmp_path / "x.c3d"), "--model", str(junk)]) == 2
+    assert "junk.onnx: not a usable landmark model" in capsys.readouterr().err
+
+
+def test_cli_solves_raw_clouds_with_the_shipped_model(tmp_path):
+    """No --model and no --labeled: the shipped default model labels the example's raw clouds."""
+    out, report = tmp_path / "s.npz", tmp_path / "s.json"
+    rc = _cli(["solve", str(EXAMPLE_C3D), "--frames", "0:8", "-o", str(out), "--json", str(report), "--quiet"])
+    assert rc == 0
+    data = json.loads(report.read_text())
+    assert data["mode"] == "model" and data["frames_solved"] == 8
 
 
 def test_solve_labeled_first_frames_of_01_01(c3d_01_01, tmp_path, capsys):

@@ -1,7 +1,7 @@
 """Fitting comparison (paper Table 5 / supplement Table 6): plain vs Barron vs noise-aware fits.
 
-    python -m training.fit_compare [--bench DIR] [--frames 300] [--noise nd nm both]
-                                   [--methods plain barron ours_m ours_mj ...] [--json out.json]
+    python -m training.fit_compare [--bench DIR] [--frames 300] [--noise nd nm both model]
+                                   [--model M.onnx] [--methods plain barron ours_m ours_mj ...] [--json out.json]
 
 Each benchmark frame is fitted on its own (shape, pose and translation per frame, cold start, as
 the paper fits TH2 scans) to noisy landmarks, and the fitted body is compared with the frame's
@@ -14,6 +14,9 @@ ground-truth body. Noise (NoiseTail's stand-ins, since no landmark model ships y
   random scale per landmark, 3-15 mm, joints 1.5x; 4% gross outliers of 5-25 cm);
 * ``both`` — the model's noise on top of the data's; occluded markers are "completed" with twice
   the model noise instead of missing (a model outputs every landmark).
+* ``model`` (with ``--model``) — the real thing: the landmark model's output on the benchmark's own
+  corrupted, unlabeled clouds (ghosts included), its per-landmark sigma seeding the noise-aware
+  fits. On a ``clean`` benchset that is the model's noise alone (n_m), on ``paper``/``heavy`` both.
 
 Without ``--bench`` the frames are synthetic (poses from the shipped pose prior, shapes N(0, I))
 with the same keys a benchset holds. Metrics over the 24 joints of the fitted vs true body:
@@ -112,6 +115,15 @@ def observed_markers(bench: dict, num_markers: int) -> np.ndarray:
     return out
 
 
+def model_output(bench: dict, model, layout, batch: int = 64) -> tuple[np.ndarray, np.ndarray | None]:
+    """The landmark model on the benchmark's clouds: (landmarks (N, L, 3), sigma (N, L) or None)."""
+    from noisetail_addon.core.pipeline import model_landmarks
+
+    cloud = np.where(bench["mask"][..., None], bench["cloud"].astype(np.float64), np.nan)
+    landmarks, sigma, _ = model_landmarks(model, cloud, np.ones(len(cloud), bool), batch, layout)
+    return landmarks, sigma
+
+
 def noisy_landmarks(bench: dict, num_markers: int, setting: str, rng: np.random.Generator) -> np.ndarray:
     clean = bench["landmarks"].astype(np.float64)
     num_landmarks = clean.shape[1]
@@ -172,14 +184,31 @@ def run(args) -> dict:
     methods = args.methods or ["plain", "barron", "ours_m", "ours_mj"]
     results = {"source": source, "frames": int(len(bench["poses"])), "layout": layout.name, "prior": prior.name,
                "seed": args.seed, "settings": {}}
-    for setting in args.noise:
-        targets = noisy_landmarks(bench, layout.num_markers, setting, np.random.default_rng(args.seed + 1))
+    model = None
+    if args.model:
+        from noisetail_addon.core.infer import LandmarkModel
+        model = LandmarkModel(args.model)
+        if model.labels != layout.landmark_labels:
+            raise SystemExit(f"error: {args.model} predicts layout {model.metadata.layout}, the benchmark uses "
+                             f"{layout.name}: pass --layout {model.metadata.layout} and a benchset of that layout")
+        results["model"] = str(args.model)
+    settings = list(args.noise) + (["model"] if model is not None and "model" not in args.noise else [])
+    for setting in settings:
+        sigma_seed = None
+        if setting == "model":
+            if model is None:
+                raise SystemExit("error: --noise model needs --model M.onnx")
+            targets, sigma_seed = model_output(bench, model, layout)
+        else:
+            targets = noisy_landmarks(bench, layout.num_markers, setting, np.random.default_rng(args.seed + 1))
         rows = {}
         for name in methods:
             options = table[name]
             fitter = BodyFitter(fast, prior, options)
             started, cpu = time.perf_counter(), time.process_time()
-            fits = [fitter.fit(targets[s:s + args.batch]) for s in range(0, len(targets), args.batch)]
+            fits = [fitter.fit(targets[s:s + args.batch],
+                               sigma_seed=None if sigma_seed is None else sigma_seed[s:s + args.batch])
+                    for s in range(0, len(targets), args.batch)]
             fit = _concat(fits)
             row = metrics(body, marks, fit, bench)
             row["ms_per_frame"] = (time.perf_counter() - started) / len(targets) * 1e3
@@ -263,7 +292,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.fit_compare", description=__doc__.splitlines()[0])
     parser.add_argument("--bench", default=None, help="benchset directory (default: synthetic frames)")
     parser.add_argument("--frames", type=int, default=300)
-    parser.add_argument("--noise", nargs="+", default=["nd", "nm", "both"], choices=("nd", "nm", "both"))
+    parser.add_argument("--noise", nargs="+", default=["nd", "nm", "both"], choices=("nd", "nm", "both", "model"))
+    parser.add_argument("--model", default=None, help="landmark model .onnx: adds the 'model' setting (its real "
+                        "output on the benchmark's clouds)")
     parser.add_argument("--methods", nargs="+", default=None, help="subset of: " + ", ".join(method_table(FitOptions())))
     parser.add_argument("--layout", default=None)
     parser.add_argument("--body", default=None)

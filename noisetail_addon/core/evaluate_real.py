@@ -117,7 +117,7 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
     from .pipeline import SolveError, _frame_slice, _resolve_body, _resolve_layout, solve_take
 
     if model is None and not labeled:
-        raise SolveError("evaluate-real needs the landmark model (none ships yet): pass --model M.onnx, "
+        raise SolveError("evaluate-real needs a landmark model: pass one (the CLI defaults to the shipped model), "
                          "or --labeled to evaluate the fitter alone on the recording's own labels")
     take = read_take(path) if not isinstance(path, MarkerTake) else path
     sl = _frame_slice(frames, take.num_frames)
@@ -181,7 +181,7 @@ def add_evaluate_real_parser(subcommands):
     p.add_argument("take", help="labeled recording (.c3d/.trc/.csv/.npz)")
     p.add_argument("--json", default=None, help="write the report as JSON")
     p.add_argument("--corrupt", default=None, choices=tuple(CORRUPTIONS), help="corrupt the input first")
-    p.add_argument("--model", default=None, help="landmark model .onnx")
+    p.add_argument("--model", default=None, help="landmark model .onnx (default: the shipped model)")
     p.add_argument("--labeled", action="store_true", help="evaluate the fitter alone on the take's labels")
     p.add_argument("--layout", default=None)
     p.add_argument("--body", default=None)
@@ -194,16 +194,15 @@ def add_evaluate_real_parser(subcommands):
 
 
 def run_evaluate_real_command(args) -> int:
-    from .pipeline import SolveOptions, _Progress
+    from .pipeline import SolveError, SolveOptions, _Progress, open_landmark_model
 
     model = None
     if not args.labeled:
-        if args.model is None:
-            print("error: evaluate-real needs the landmark model, and none ships yet: pass --model M.onnx, or "
-                  "--labeled to evaluate the fitter alone on the recording's own labels", file=sys.stderr)
+        try:
+            model = open_landmark_model(args.model)
+        except SolveError as exc:
+            print(f"error: {exc}", file=sys.stderr)
             return 2
-        from .infer import LandmarkModel
-        model = LandmarkModel(args.model)
     progress = _Progress(args.quiet)
     try:
         report = evaluate_real(args.take, model, args.labeled, args.corrupt, args.layout, args.body, args.frames,

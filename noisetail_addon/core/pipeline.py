@@ -281,7 +281,7 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
     if model is None:
         if take.labels is None:
             raise SolveError(f"{take.source_path or 'take'}: no landmark model given and the take is unlabeled; "
-                             "a landmark model is needed for raw clouds (none ships yet: pass --model M.onnx)")
+                             "a landmark model is needed for raw clouds (pass one, e.g. the shipped default_model_path())")
         targets = labeled_targets(take, layout)
     else:
         targets, seed, confidences = model_landmarks(model, points, valid, opts.inference_batch, layout,
@@ -441,7 +441,7 @@ def add_solve_parser(subcommands):
     p.add_argument("input", help="recording (.c3d/.trc/.csv/.npz)")
     p.add_argument("-o", "--output", default=None, help="result .npz (default: INPUT stem + _solved.npz)")
     p.add_argument("--blend", default=None, help="also write a .blend (needs Blender's bpy)")
-    p.add_argument("--model", default=None, help="landmark model .onnx (raw, unlabeled clouds)")
+    p.add_argument("--model", default=None, help="landmark model .onnx (default: the shipped model)")
     p.add_argument("--labeled", action="store_true", help="use the take's own labeled markers (no network)")
     p.add_argument("--body", default=None, help="body file or shipped name (default: anny24)")
     p.add_argument("--layout", default=None, help="layout JSON or shipped name (default: the model's, else cmu41)")
@@ -459,21 +459,36 @@ def add_solve_parser(subcommands):
     return p
 
 
+def open_landmark_model(path=None):
+    """The landmark model at ``path`` or, with None, the shipped one; a ``SolveError`` (not a
+    traceback) when ONNX Runtime is missing or no model is there."""
+    try:
+        from .infer import LandmarkModel, default_model_path
+    except ImportError as exc:
+        raise SolveError(f"landmark inference is not available ({exc})") from exc
+    if path is None:
+        try:
+            path = default_model_path()
+        except FileNotFoundError as exc:
+            raise SolveError(f"{exc}; or --labeled to solve a labeled take from its own markers") from exc
+    if not Path(path).is_file():
+        raise SolveError(f"{path}: landmark model not found")
+    try:
+        return LandmarkModel(path)
+    except Exception as exc:  # ONNX Runtime raises its own types for a file that is not a model
+        raise SolveError(f"{path}: not a usable landmark model ({exc})") from exc
+
+
 def run_solve_command(args) -> int:
     from .io import read_take
 
-    if args.model is None and not args.labeled:
-        print("error: no landmark model: pass --model M.onnx for raw clouds (a shipped model comes later), "
-              "or --labeled to solve a labeled take from its own markers", file=sys.stderr)
-        return 2
     model = None
-    if args.model is not None and not args.labeled:
+    if not args.labeled:
         try:
-            from .infer import LandmarkModel
-        except ImportError as exc:
-            print(f"error: landmark inference is not available ({exc})", file=sys.stderr)
+            model = open_landmark_model(args.model)
+        except SolveError as exc:
+            print(f"error: {exc}", file=sys.stderr)
             return 2
-        model = LandmarkModel(args.model)
     take = read_take(args.input)
     options = SolveOptions(method=args.method, use=args.use, prior=args.prior, window=args.window,
                            smooth_weight=args.smooth, interruptible=True)
