@@ -1,1 +1,2 @@
-"""Pose priors: the simple Gaussian-mixture prior (``gmm``) until a VAE prior is trained."""
+"""Pose priors: the Gaussian-mixture prior (``gmm``) and the paper's VAE prior RVPoser (``rvposer``,
+with its sample metrics in ``metrics``); both export files that ``core.fit.prior.load_pose_prior`` reads."""

@@ -43,6 +43,7 @@ from .jacobians import update_local_rotations
 from .prior import GaussianPosePrior, load_pose_prior
 from .robust import barron
 from .so3 import left_jacobian, left_jacobian_inverse
+from .vae_prior import VAEPosePrior
 
 METHODS = ("plain", "barron", "noise_aware")
 USES = ("markers", "joints", "both")
@@ -128,7 +129,8 @@ class _State:
 class BodyFitter:
     """Fits a body (via a layout's landmarks) to target landmarks with one of the methods above."""
 
-    def __init__(self, landmarks, prior: GaussianPosePrior | None = None, options: FitOptions | None = None):
+    def __init__(self, landmarks, prior: GaussianPosePrior | VAEPosePrior | None = None,
+                 options: FitOptions | None = None):
         self.fl: FastLandmarks = as_fast(landmarks)
         self.body = self.fl.body
         self.prior = prior if prior is not None else load_pose_prior()
@@ -503,9 +505,10 @@ class _Problem:
         npj = len(pj)
         chain = self._prior_chain(ev, pj)  # (n, P, 3, 3)
         lam = 2 * o.prior_weight
-        u = f.prior.gradient_direction(ev.z, ev.component).reshape(n, npj, 3)  # A^T z
+        theta = f.prior.body_pose(ev.angles)  # a learned prior linearises at the pose; a Gaussian ignores it
+        u = f.prior.gradient_direction(ev.z, ev.component, theta).reshape(n, npj, 3)  # A^T z
         g_prior = lam * np.matmul(np.swapaxes(chain, -1, -2), u[..., None])[..., 0]  # (n, P, 3)
-        precision = f.prior.precision_blocks(ev.component)  # (1|n, P(j), 3P(r), 3(d))
+        precision = f.prior.precision_blocks(ev.component, theta)  # (1|n, P(j), 3P(r), 3(d))
         lam_d = np.matmul(precision, chain)  # (n, P(j), 3P(r), 3(a)): (Lambda D)[r, (j, a)]
         lam_d = lam_d.reshape(n, npj, npj, 3, 3).transpose(0, 2, 3, 1, 4).reshape(n, npj, 3, 3 * npj)  # [i, c, (j a)]
         h_prior = lam * np.matmul(np.swapaxes(chain, -1, -2), lam_d)  # (n, P(i), 3(e), 3P)
@@ -724,7 +727,7 @@ class _Problem:
         component = f.prior.select(theta)
         z = f.prior.residual(theta, component)
         energy = energy + o.prior_weight * ((z ** 2).sum(-1) + 2 * f.prior.component_cost[component])
-        g_theta = 2 * o.prior_weight * f.prior.gradient_direction(z, component)
+        g_theta = 2 * o.prior_weight * f.prior.gradient_direction(z, component, theta)
         g_pose[:, f.prior_joints] += g_theta.reshape(n, -1, 3)
         hands = f.hand_joints
         energy = energy + o.hand_weight * (a[:, hands] ** 2).sum((1, 2))

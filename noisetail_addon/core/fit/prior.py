@@ -13,7 +13,14 @@ What a prior must provide (a VAE decoder exported to ONNX can fill it):
 * ``select(theta) -> component (B,)`` — any per-frame discrete state (0 for a single decoder);
 * ``residual(theta, component) -> z (B, D)`` and ``residual_jacobian(theta, component) ->
   dz/dtheta (B, D, 63)``: the fitters minimise ``lambda_z |z(theta)|^2`` in pose space;
-* ``encode`` / ``decode`` for the latent view (warm starts, sampling).
+* ``encode`` / ``decode`` for the latent view (warm starts, sampling);
+* for the fitters' Gauss-Newton steps, ``gradient_direction(z, component, theta)`` = (dz/dtheta)^T z
+  and ``precision_blocks(component, theta)`` = (dz/dtheta)^T (dz/dtheta) as per-joint column blocks,
+  and ``component_cost`` (K,) the per-component constant of the energy. A Gaussian's are constant
+  per component (``theta`` unused); the learned VAE prior's (``vae_prior.VAEPosePrior``, the
+  paper's RVPoser, ``z(theta)`` its encoder mean) depend on the pose.
+
+``load_pose_prior`` reads either file by its ``format`` field.
 
 File format (``assets/priors/pose_gmm.npz``, ``format = "noisetail-pose-prior-1"``): ``means``
 (K, 63), ``covariances`` (K, 63, 63), ``weights`` (K,), ``joints`` (21,) SMPL joint indices,
@@ -126,13 +133,13 @@ class GaussianPosePrior:
         component = self.select(theta) if component is None else component
         return np.einsum("bij,bj->bi", self.whitening[component], theta - self.means[component])
 
-    def gradient_direction(self, z: np.ndarray, component: np.ndarray) -> np.ndarray:
-        """A_k^T z (B, 63): half the gradient of |z|^2 in theta."""
+    def gradient_direction(self, z: np.ndarray, component: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
+        """A_k^T z (B, 63): half the gradient of |z|^2 in theta (``theta`` unused: A_k is constant)."""
         if self.num_components == 1:
             return z @ self.whitening[0]
         return np.einsum("bji,bj->bi", self.whitening[component], z)
 
-    def precision_blocks(self, component: np.ndarray) -> np.ndarray:
+    def precision_blocks(self, component: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
         """Precision A^T A as column blocks per joint: (1 or B, P, 63, 3) with [j, r, d] = Lambda[r, 3j + d]."""
         if self._blocks is None:
             k, dim = self.precisions.shape[:2]
@@ -144,7 +151,7 @@ class GaussianPosePrior:
         component = self.select(theta) if component is None else component
         return self.whitening[component]
 
-    def precision(self, component: np.ndarray) -> np.ndarray:
+    def precision(self, component: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
         """(B, 63, 63) A_k^T A_k: the Gauss-Newton matrix of |z|^2 in theta."""
         return self.precisions[component]
 
@@ -165,12 +172,28 @@ class GaussianPosePrior:
         return self.decode(rng.standard_normal((count, self.dim)), component)
 
 
-def load_pose_prior(path: str | Path | None = None) -> GaussianPosePrior:
-    """The fitted prior at ``path`` (default: the shipped ``pose_gmm.npz``), else the isotropic one."""
+def prior_file_format(path: str | Path) -> str:
+    """The ``format`` string of a prior file ("" when it has none)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return str(data["format"]) if "format" in data.files else ""
+    except (OSError, ValueError) as exc:
+        raise PosePriorError(f"{path}: cannot read pose prior ({exc})") from exc
+
+
+def load_pose_prior(path: str | Path | None = None):
+    """The prior at ``path`` (default: the shipped ``pose_gmm.npz``), else the isotropic one.
+
+    A Gaussian mixture file (``noisetail-pose-prior-1``) gives a ``GaussianPosePrior``, a VAE
+    file (``noisetail-vae-prior-1``) a ``vae_prior.VAEPosePrior``; "isotropic" the fallback."""
     if path is None:
         if not DEFAULT_PRIOR_FILE.exists():
             return GaussianPosePrior.isotropic()
         path = DEFAULT_PRIOR_FILE
     if str(path) == "isotropic":
         return GaussianPosePrior.isotropic()
+    from .vae_prior import VAE_PRIOR_FORMAT, VAEPosePrior  # it imports this module
+
+    if prior_file_format(path) == VAE_PRIOR_FORMAT:
+        return VAEPosePrior.load(path)
     return GaussianPosePrior.load(path)

@@ -1,0 +1,240 @@
+"""RVPoser (training/prior/rvposer.py), its sample metrics and the run-time VAE prior
+(core/fit/vae_prior.py) in the fitter: architecture rules, training and exact resume, export
+parity, analytic Jacobians, the fitter with the VAE prior."""
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from noisetail_addon.core.body import load_body
+from noisetail_addon.core.fit.noise_aware import BodyFitter, FitOptions, _Problem, _State
+from noisetail_addon.core.fit.prior import BODY_JOINTS, GaussianPosePrior, load_pose_prior
+from noisetail_addon.core.fit.vae_prior import VAE_PRIOR_FORMAT, VAEPosePrior
+from noisetail_addon.core.layouts import Layout, LayoutLandmarks, LayoutMarker, load_layout
+from noisetail_addon.core.rotations import axis_angle_to_matrix
+from training.prior.metrics import diversity, frechet_distance, pose_features
+from training.prior.rvposer import (RVPoser, RVPoserConfig, TrainConfig, export, joints_from_body_pose,
+                                    load_rvposer, matrix_to_axis_angle, to_numpy_prior, train_rvposer)
+
+from synthetic_body import NUM_BETAS, random_pose, synthetic_body
+
+torch.set_num_threads(1)
+SMALL = RVPoserConfig(hidden=48, latent_dim=8)
+
+
+def _pose_set(rng, count, modes=3, spread=0.08):
+    """(count, 21, 3) body poses around a few random modes: a learnable toy distribution."""
+    centres = rng.normal(0, 0.5, (modes, 21, 3))
+    return (centres[rng.integers(0, modes, count)] + rng.normal(0, spread, (count, 21, 3))).astype(np.float32)
+
+
+def _perturbed_model(config=SMALL, seed=0) -> RVPoser:
+    """A model whose batch norms hold non-trivial running statistics (so export must fold them)."""
+    torch.manual_seed(seed)
+    model = RVPoser(config)
+    for module in model.modules():
+        if isinstance(module, nn.BatchNorm1d):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.2, 0.2)
+    return model.eval()
+
+
+def test_architecture_follows_the_paper():
+    model = RVPoser()
+    assert model.config.latent_dim == 32 and model.config.hidden == 512
+    encoder = list(model.encoder)
+    assert isinstance(encoder[0], nn.Linear), "no batch norm (or anything) before the encoder's first FC"
+    assert encoder[0].in_features == 21 * 9
+    assert not any(isinstance(m, nn.Dropout) for m in model.decoder.modules()), "no dropout in the decoder"
+    assert isinstance(list(model.decoder)[-1], nn.Linear), "no activation after the decoder's last layer"
+    assert list(model.decoder)[-1].out_features == 21 * 6
+    assert any(isinstance(m, nn.BatchNorm1d) for m in model.encoder)
+    model.eval()
+    pose = torch.as_tensor(_pose_set(np.random.default_rng(0), 4))
+    q = model.encode(pose)
+    assert isinstance(q, torch.distributions.Normal) and q.loc.shape == (4, 32) and (q.scale > 0).all()
+    torch.testing.assert_close(model.encode_mean(pose), q.loc)
+    out = model(pose)
+    assert set(out) == {"mean", "std", "z", "matrices", "pose"}
+    rot = model.decode_matrices(out["z"])
+    eye = torch.eye(3).expand(4, 21, 3, 3)
+    torch.testing.assert_close(rot.transpose(-1, -2) @ rot, eye, atol=1e-5, rtol=0)
+    assert torch.allclose(torch.det(rot), torch.ones(4, 21), atol=1e-5)
+    assert model.decode(out["z"]).shape == (4, 21, 3)
+    assert RVPoserConfig.from_dict(SMALL.to_dict()) == SMALL
+
+
+def test_torch_log_map_and_forward_kinematics_match_numpy():
+    rng = np.random.default_rng(1)
+    aa = rng.normal(0, 1.2, (50, 3))
+    aa[0] = 0.0
+    aa[1] = [np.pi - 1e-4, 0, 0]  # near the half turn the log map switches branches
+    rot = torch.as_tensor(axis_angle_to_matrix(aa))
+    back = matrix_to_axis_angle(rot).numpy()
+    np.testing.assert_allclose(axis_angle_to_matrix(back), rot.numpy(), atol=1e-9)
+    body = load_body()
+    pose = rng.normal(0, 0.4, (3, 21, 3))
+    full = np.zeros((3, 24, 3))
+    full[:, BODY_JOINTS] = pose
+    expected = body.forward(np.zeros(body.num_betas), full, np.zeros(3)).joints
+    np.testing.assert_allclose(joints_from_body_pose(torch.as_tensor(pose), body).numpy(), expected, atol=1e-9)
+
+
+def test_training_reduces_the_loss_and_resumes_exactly(tmp_path):
+    rng = np.random.default_rng(2)
+    train, val = _pose_set(rng, 512), _pose_set(np.random.default_rng(2), 64)
+    body = synthetic_body()
+    cfg = TrainConfig(steps=80, batch_size=64, lr=3e-3, warmup_steps=5, log_every=10, val_every=20,
+                      checkpoint_every=20)
+    summary = train_rvposer(train, val, tmp_path / "a", body, SMALL, cfg, progress=False)
+    vals = [row["val_total"] for row in summary_history(tmp_path / "a") if "val_total" in row]
+    assert summary["steps"] == 80 and vals[-1] < 0.5 * vals[0], vals
+    for name in ("last.pt", "best.pt", "log.csv", "curves.png"):
+        assert (tmp_path / "a" / name).exists()
+    # Stopped half way and resumed: the same weights, bit for bit.
+    short = TrainConfig(**{**cfg.to_dict(), "steps": 12})
+    train_rvposer(train, val, tmp_path / "b", body, SMALL, short, progress=False)
+    train_rvposer(train, val, tmp_path / "c", body, SMALL, short, stop_step=5, progress=False)
+    train_rvposer(train, val, tmp_path / "c", body, SMALL, short, resume=True, progress=False)
+    straight, resumed = load_rvposer(tmp_path / "b" / "last.pt"), load_rvposer(tmp_path / "c" / "last.pt")
+    for (name, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert not torch.equal(straight.state_dict()["mean_head.weight"], RVPoser(SMALL).state_dict()["mean_head.weight"])
+
+
+def summary_history(run):
+    return torch.load(run / "last.pt", weights_only=False)["history"]
+
+
+@pytest.mark.parametrize("input_repr", ["matrix", "6d"])
+def test_export_matches_torch_in_float64(tmp_path, input_repr):
+    config = RVPoserConfig(hidden=48, latent_dim=8, input_repr=input_repr)
+    model = _perturbed_model(config).double()
+    prior = to_numpy_prior(model)
+    rng = np.random.default_rng(3)
+    theta = rng.normal(0, 0.6, (6, 63))
+    z_torch = model.encode_mean(torch.as_tensor(theta.reshape(6, 21, 3))).detach().numpy()
+    z_numpy = prior.encode_mean(theta)
+    assert np.abs(z_numpy - z_torch).max() <= 1e-5 * np.abs(z_torch).max()
+    latent = rng.normal(size=(6, config.latent_dim))
+    rot_torch = model.decode_matrices(torch.as_tensor(latent)).detach().numpy()
+    assert np.abs(prior.decode_matrices(latent) - rot_torch).max() <= 1e-5
+    pose_torch = model.decode(torch.as_tensor(latent)).detach().numpy().reshape(6, -1)
+    np.testing.assert_allclose(prior.decode(latent), pose_torch, atol=1e-6)
+    # Through the file (float32 weights) and the format dispatch of load_pose_prior.
+    checkpoint = tmp_path / "best.pt"
+    torch.save({"format": "noisetail-rvposer-checkpoint-1", "config": config.to_dict(),
+                "state_dict": model.float().state_dict(), "step": 0}, checkpoint)
+    export(checkpoint, tmp_path / "vae.npz")
+    with np.load(tmp_path / "vae.npz") as data:
+        assert str(data["format"]) == VAE_PRIOR_FORMAT and "mocap.cs.cmu.edu" in str(data["notice"])
+    loaded = load_pose_prior(tmp_path / "vae.npz")
+    assert isinstance(loaded, VAEPosePrior) and loaded.latent_dim == config.latent_dim
+    assert np.abs(loaded.encode_mean(theta) - z_torch).max() <= 1e-5 * np.abs(z_torch).max()
+
+
+def test_jacobians_match_finite_differences():
+    prior = to_numpy_prior(_perturbed_model().double())
+    rng = np.random.default_rng(4)
+    theta, latent, eps = rng.normal(0, 0.6, (3, 63)), rng.normal(size=(3, 8)), 1e-6
+    jac = prior.encoder_jacobian(theta)
+    numeric = np.stack([(prior.encode_mean(theta + eps * e) - prior.encode_mean(theta - eps * e)) / (2 * eps)
+                        for e in np.eye(63)], axis=-1)
+    assert jac.shape == (3, 8, 63) and np.abs(jac - numeric).max() <= 1e-6 * np.abs(numeric).max()
+    jac = prior.decoder_jacobian(latent)
+    numeric = np.stack([(prior.decode(latent + eps * e) - prior.decode(latent - eps * e)) / (2 * eps)
+                        for e in np.eye(8)], axis=-1)
+    assert jac.shape == (3, 63, 8) and np.abs(jac - numeric).max() <= 1e-6 * np.abs(numeric).max()
+    # The fitter's view: J^T z and J^T J in the Gaussian prior's block layout.
+    z = prior.residual(theta)
+    np.testing.assert_allclose(prior.gradient_direction(z, prior.select(theta), theta),
+                               np.einsum("bzi,bz->bi", prior.residual_jacobian(theta), z))
+    blocks = prior.precision_blocks(prior.select(theta), theta)
+    full = prior.precision(prior.select(theta), theta)
+    assert blocks.shape == (3, 21, 63, 3)
+    np.testing.assert_allclose(blocks[:, 4, :, 1], full[:, :, 3 * 4 + 1])
+
+
+def test_fitter_energy_gradient_with_the_vae_prior():
+    body = synthetic_body(with_posedirs=False)
+    markers = [LayoutMarker(f"M{i}", int(v), 0.012, (0.0, 0.0, 0.0)) for i, v in enumerate([2, 31, 64, 97, 122, 140])]
+    marks = LayoutLandmarks(body, Layout("t", "synthetic", markers, ["pelvis", "left_knee", "head"]))
+    rng = np.random.default_rng(5)
+    batch, num_landmarks = 2, marks.layout.num_landmarks
+    pose, trans, betas = random_pose(rng, batch, 0.3), rng.normal(size=(batch, 3)), rng.normal(size=(batch, NUM_BETAS))
+    targets = marks(betas, pose, trans) + rng.normal(0, 0.01, (batch, num_landmarks, 3))
+    prior = to_numpy_prior(_perturbed_model().double())
+    options = FitOptions(prior_weight=0.3, hand_weight=0.5)
+    problem = _Problem(BodyFitter(marks, prior, options), targets, None, options, None, None)
+    problem.shape_in_energy = False
+    state = _State(axis_angle_to_matrix(pose), trans.copy(), betas.copy(), np.full((batch, num_landmarks), 0.01),
+                   np.zeros(batch, int), np.full(batch, -4.5))
+    slot = {"pose": slice(0, 72), "trans": slice(72, 75)}
+    x = np.concatenate([(pose + rng.normal(0, 0.05, pose.shape)).reshape(batch, -1), trans], axis=1)
+    rows = np.arange(batch)
+    energy, grad = problem.energy_and_gradient(rows, state, x, slot, problem.active)
+    eps = 1e-6
+    numeric = np.stack([(problem.energy_and_gradient(rows, state, x + eps * e, slot, problem.active)[0]
+                         - problem.energy_and_gradient(rows, state, x - eps * e, slot, problem.active)[0]) / (2 * eps)
+                        for e in np.eye(x.shape[1])], axis=-1)
+    assert np.abs(grad - numeric).max() <= 1e-5 * np.abs(numeric).max()
+
+
+def test_fitter_recovers_a_pose_with_the_vae_prior():
+    body = load_body()
+    marks = LayoutLandmarks(body, load_layout("cmu41_anatomical", body))
+    rng = np.random.default_rng(6)
+    pose = np.zeros((3, 24, 3))
+    pose[:, BODY_JOINTS] = rng.normal(0, 0.25, (3, 21, 3))
+    pose[:, 0] = rng.normal(0, 0.8, (3, 3))
+    trans, betas = rng.normal(0, 0.4, (3, 3)), rng.normal(0, 1, (3, body.num_betas))
+    targets = marks(betas, pose, trans)
+    prior = to_numpy_prior(_perturbed_model().double())
+    fit = BodyFitter(marks, prior, FitOptions(prior_weight=1e-3)).fit(targets, betas=betas)
+    error = np.linalg.norm(body.forward(betas, fit.rot_local, fit.trans).joints
+                           - body.forward(betas, pose, trans).joints, axis=-1)
+    assert error.max() < 0.005, error.max()
+    # The prior pulls: a heavy weight moves the fit towards the encoder's origin (|z| shrinks).
+    heavy = BodyFitter(marks, prior, FitOptions(prior_weight=10.0)).fit(targets, betas=betas)
+    light_z = prior.energy(prior.body_pose(fit.pose))
+    heavy_z = prior.energy(prior.body_pose(heavy.pose))
+    assert np.all(heavy_z < light_z)
+
+
+def test_fid_and_diversity_sanity():
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(500, 8))
+    assert abs(frechet_distance(a, a)) < 1e-8
+    shift = np.full(8, 0.5)
+    assert frechet_distance(a, a + shift) == pytest.approx((shift ** 2).sum(), rel=1e-6)
+    assert frechet_distance(a, 2 * a) > 0.5
+    assert diversity(a) == pytest.approx(4.0, rel=0.1)  # E|x - y| for N(0, I_8) ~ sqrt(2 * 8)
+    assert diversity(np.zeros((10, 8))) == 0.0
+    poses = _pose_set(rng, 40).astype(np.float64)
+    features = pose_features(poses, load_body())
+    assert features.shape == (40, 32)
+    np.testing.assert_allclose(pose_features(poses, load_body()), features)  # fixed projection
+    assert frechet_distance(features, pose_features(poses + 0.3, load_body())) > 1e-3
+
+
+def test_gaussian_prior_ignores_the_pose_argument():
+    prior = GaussianPosePrior(np.zeros((2, 63)), np.stack([np.eye(63) * 0.2, np.eye(63) * 0.1]), [0.6, 0.4])
+    theta = np.random.default_rng(8).normal(0, 0.3, (4, 63))
+    component = prior.select(theta)
+    z = prior.residual(theta, component)
+    np.testing.assert_array_equal(prior.gradient_direction(z, component, theta), prior.gradient_direction(z, component))
+    np.testing.assert_array_equal(prior.precision_blocks(component, theta), prior.precision_blocks(component))
+
+
+def test_shipped_vae_prior_loads_with_its_notice():
+    from noisetail_addon.core.fit.vae_prior import DEFAULT_VAE_PRIOR_FILE
+
+    if not DEFAULT_VAE_PRIOR_FILE.exists():
+        pytest.skip("no shipped VAE prior")
+    prior = load_pose_prior(DEFAULT_VAE_PRIOR_FILE)
+    assert isinstance(prior, VAEPosePrior) and prior.latent_dim == 32 and list(prior.joints) == list(range(1, 22))
+    assert "mocap.cs.cmu.edu" in prior.notice and "EIA-0196217" in prior.notice
+    assert prior.decode(np.zeros((1, 32))).shape == (1, 63)
