@@ -2,7 +2,7 @@
 
     python -m training.prior.rvposer train --corpus DIR --out RUN [--minutes M] [--steps N]
         [--resume] [--seed 0] [--hidden 512] [--batch 256] [--threads 1] [--no-mirror]
-        [--loss-weight kl=0.01 ...]
+        [--loss-weight kl=0.1 ...]
     python -m training.prior.rvposer export --checkpoint RUN/best.pt
         [--out noisetail_addon/assets/priors/rvposer.npz]
 
