@@ -10,24 +10,27 @@ Loss (paper, Eq. 3 and the supplement's Eq. 1), per sample, summed over landmark
     Welsch_nu(x) = 1 - exp(-|x|^2 / (2 nu^2))  on normalized 3D coordinates, nu = 0.05,
 
 with the JS divergence of each landmark averaged over the two views and ``rho`` the sample's weight
-(``SynthBatch.weights``: 1 today; the balancing issue will plug relevance weights in there), the
-batch loss the mean over samples. Adam, lr 2e-4 x 0.95 every 4 epochs, batch 16, fixed seed (the
-``paper`` config; ``cpu_default`` uses lr 1e-3, see ``training/models/README.md``); an "epoch" is
-``epoch_samples`` synthetic samples (all in ``training/configs``).
+(``SynthBatch.weights``: 1 for the "synth" source, the pose's relevance for the "balanced" source of
+``training/balance``), the batch loss the mean over samples; ``loss.bmse_weight`` > 0 adds Balanced
+MSE (``training/balance/bmse.py``, its learnable sigma_n optimized and checkpointed with the model).
+Adam, lr 2e-4 x 0.95 every 4 epochs, batch 16, fixed seed (the ``paper`` config; ``cpu_default``
+uses lr 1e-3, see ``training/models/README.md``); an "epoch" is ``epoch_samples`` synthetic samples
+(all in ``training/configs``).
 
 The shipped CPU model (about 2 hours on 2 cores, resumable: rerun the same command with --resume):
 
     python -m training.data benchset --corpus CORPUS --out VAL --noise paper --frames 1000 --split val
     python -m training.train --config cpu_default --out RUN --corpus CORPUS --val-bench VAL --resume
 
-Samples come from a pluggable source (``SAMPLE_SOURCES``; "synth" wraps ``training.synth.Synthesizer``):
-anything with ``sample(batch_size) -> SynthBatch``, ``state_dict()`` and ``load_state_dict()``.
+Samples come from a pluggable source (``SAMPLE_SOURCES``; "synth" wraps ``training.synth.Synthesizer``,
+"balanced" is ``training/balance/source.py``): anything with ``sample(batch_size) -> SynthBatch``,
+``state_dict()`` and ``load_state_dict()``.
 
 Checkpoints (``last.pt`` every ``checkpoint_every`` steps and at the end, ``best.pt`` at the best
-validation rmse3 = (1 - PCK3) x RMSE over all landmarks) hold the model, optimizer, scheduler, the
-torch/numpy/python RNG states, the sample source's generators and the sample counter: a resumed run
-continues bit for bit as if never stopped. Logs in ``--out``: ``train_log.csv``, ``val_log.csv``,
-``curves.png`` (TensorBoard too when installed), ``summary.json``.
+validation rmse3 = (1 - PCK3) x RMSE over all landmarks) hold the model (and BMSE's sigma_n),
+optimizer, scheduler, the torch/numpy/python RNG states, the sample source's generators and the
+sample counter: a resumed run continues bit for bit as if never stopped. Logs in ``--out``:
+``train_log.csv``, ``val_log.csv``, ``curves.png`` (TensorBoard too when installed), ``summary.json``.
 """
 
 from __future__ import annotations
@@ -117,8 +120,9 @@ def welsch(pred: torch.Tensor, target: torch.Tensor, nu: float) -> torch.Tensor:
     return 1.0 - torch.exp(-((pred.float() - target.float()) ** 2).sum(-1) / (2.0 * nu * nu))
 
 
-def landmark_loss(out: dict, batch, loss_cfg) -> tuple[torch.Tensor, dict]:
-    """The paper's supervision; returns the batch loss and its parts (detached means)."""
+def landmark_loss(out: dict, batch, loss_cfg, bmse=None) -> tuple[torch.Tensor, dict]:
+    """The paper's supervision; returns the batch loss and its parts (detached means). ``bmse``: a
+    ``training.balance.bmse.BalancedMSE`` adds ``loss_cfg.bmse_weight`` x its BMC loss."""
     if out.get("log_probs") is not None:
         js = js_from_profiles(out["log_probs"], out["probs"], batch.heatmap_x.float(), batch.heatmap_y.float())
     else:
@@ -134,6 +138,10 @@ def landmark_loss(out: dict, batch, loss_cfg) -> tuple[torch.Tensor, dict]:
         err = (out["landmarks"].float() - batch.targets_norm.float()).norm(dim=-1)
         parts = {"js": float(js.sum(-1).mean()), "welsch": float(wl.sum(-1).mean()),
                  "rmse_norm": float(err.pow(2).mean(-1).sqrt().mean())}
+    if bmse is not None:
+        balanced = bmse(out["landmarks"], batch.targets_norm, batch.num_markers)
+        loss = loss + loss_cfg.bmse_weight * balanced
+        parts.update(bmse=float(balanced.detach()), bmse_sigma=float(bmse.noise_sigma.detach()))
     return loss, parts
 
 
@@ -185,10 +193,22 @@ def make_synth_source(cfg: TrainConfig, body, layout, device, seed: int) -> Synt
 
 # kind -> factory(cfg, body, layout, device, seed) -> source. Later issues register theirs here.
 SAMPLE_SOURCES = {"synth": make_synth_source}
+# kind -> module that registers it on import (they import this module, so not imported up here).
+SOURCE_MODULES = {"balanced": "training.balance.source"}
 
 
 def register_source(kind: str, factory) -> None:
     SAMPLE_SOURCES[kind] = factory
+
+
+def source_factory(kind: str):
+    if kind not in SAMPLE_SOURCES and kind in SOURCE_MODULES:
+        import importlib
+
+        importlib.import_module(SOURCE_MODULES[kind])
+    if kind not in SAMPLE_SOURCES:
+        raise KeyError(f"unknown source.kind '{kind}' (registered: {', '.join(sorted(SAMPLE_SOURCES))})")
+    return SAMPLE_SOURCES[kind]
 
 
 # ----------------------------------------------------------------------------------- validation
@@ -341,8 +361,14 @@ class Trainer:
 
             self.model = DistributedDataParallel(self.net, device_ids=[device.index] if device.type == "cuda" else None)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        self.bmse = None  # Balanced MSE's learnable noise scale, only when the loss uses it
+        if cfg.loss.bmse_weight > 0:
+            from training.balance.bmse import BalancedMSE
+
+            self.bmse = BalancedMSE(cfg.loss.bmse_init_sigma, cfg.loss.bmse_landmarks).to(device)
+            self.optimizer.add_param_group({"params": list(self.bmse.parameters()), "lr": cfg.loss.bmse_sigma_lr})
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=cfg.lr_step_epochs, gamma=cfg.lr_gamma)
-        self.source = SAMPLE_SOURCES[cfg.source.kind](cfg, self.body, self.layout, device, cfg.seed + 1000 * self.rank)
+        self.source = source_factory(cfg.source.kind)(cfg, self.body, self.layout, device, cfg.seed + 1000 * self.rank)
         self.step = 0
         self.samples_seen = 0  # global (all ranks)
         self.epoch = 0
@@ -378,6 +404,7 @@ class Trainer:
             "step": self.step, "samples_seen": self.samples_seen, "epoch": self.epoch, "best": dict(self.best),
             "history": self.history, "val_history": self.val_history, "timing": dict(self.timing),
             "elapsed_s": self.elapsed(), "summary": self.summary(),
+            **({"bmse": self.bmse.state_dict()} if self.bmse is not None else {}),
         }
 
     def save(self, path: Path, state: dict | None = None) -> None:
@@ -393,6 +420,8 @@ class Trainer:
         self.net.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
+        if self.bmse is not None:
+            self.bmse.load_state_dict(ckpt["bmse"])
         ranks = ckpt["ranks"]
         mine = ranks[self.rank] if self.rank < len(ranks) else None
         if mine is not None:
@@ -420,9 +449,10 @@ class Trainer:
         self.model.train()
         with autocast(dev, cfg.amp):
             out = self.model(depth)
-        loss, parts = landmark_loss(out, batch, cfg.loss)
+        loss, parts = landmark_loss(out, batch, cfg.loss, self.bmse)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        self._average_loss_gradients()
         self.optimizer.step()
         self._sync()
         t2 = time.perf_counter()
@@ -436,6 +466,17 @@ class Trainer:
             self.epoch += 1
             self.scheduler.step()
         return {"loss": float(loss.detach()), **parts, "synth_ms": 1e3 * (t1 - t0), "net_ms": 1e3 * (t2 - t1)}
+
+    def _average_loss_gradients(self) -> None:
+        """DDP averages the network's gradients; the loss' own parameters (BMSE's sigma_n) by hand."""
+        if not self.distributed or self.bmse is None:
+            return
+        import torch.distributed as dist
+
+        for param in self.bmse.parameters():
+            if param.grad is not None:
+                dist.all_reduce(param.grad, op=dist.ReduceOp.SUM)
+                param.grad /= self.world
 
     def _sync(self):
         if self.device.type == "cuda":

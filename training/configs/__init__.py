@@ -25,7 +25,8 @@ CONFIG_DIR = Path(__file__).resolve().parent
 @dataclass
 class SourceConfig:
     """Where training samples come from. ``kind`` names a factory registered in
-    ``training.train.SAMPLE_SOURCES`` ("synth": ``training.synth.Synthesizer``)."""
+    ``training.train.SAMPLE_SOURCES`` ("synth": ``training.synth.Synthesizer``; "balanced":
+    ``training.balance.source``, relevance weights and tail oversampling, set in ``balance``)."""
 
     kind: str = "synth"
     corpus: str | None = None  # prepared motion corpus (training/data); None: random poses
@@ -33,17 +34,26 @@ class SourceConfig:
     fps: float | None = None  # keep about this many frames per second of each clip
     preset: str = "paper"  # corruption preset of training.synth.config
     synth: dict = field(default_factory=dict)  # SynthConfig.from_dict overrides (augment, corruption, ...)
+    # kind "balanced" (training/balance/source.py BalanceSettings): relevance table, prior, rho weights,
+    # anchor exclusion, oversampling share and method
+    balance: dict = field(default_factory=dict)
 
 
 @dataclass
 class LossConfig:
     """rho * (js_weight * JS(H_gt, softmax(H_est)) + welsch_weight * Welsch_nu(l_gt, l_est)) summed over
-    landmarks (JS averaged over the two views), averaged over the batch."""
+    landmarks (JS averaged over the two views), averaged over the batch; plus bmse_weight * BMC
+    (Balanced MSE) when bmse_weight > 0."""
 
     js_weight: float = 1.0  # lambda (the paper does not give its value)
     welsch_weight: float = 1.0
     welsch_nu: float = 0.05  # normalized units (paper)
     mask_out_of_view: bool = True  # no JS term for a landmark outside the cube (its target map is truncated)
+    # Balanced MSE (training/balance/bmse.py), the competing balancing method: + bmse_weight * BMC.
+    bmse_weight: float = 0.0  # 0: off (default runs unchanged)
+    bmse_init_sigma: float = 0.1  # initial sigma_n, normalized units (learnt)
+    bmse_sigma_lr: float = 1e-2  # sigma_n's learning rate (its own optimizer group)
+    bmse_landmarks: str = "joints"  # "joints" | "all"
 
 
 @dataclass

@@ -22,7 +22,8 @@ preset. The output directory holds
   ==============  =================  ==================================================
 
 * ``bench.json``: format, preset, seed, the full synthesis config, layout (name, path, labels),
-  body, corpus path and split, frame count and file list.
+  body, corpus path and split, frame count, how the frames were selected (``selection``: random, or
+  e.g. the tail benchmark's highest-relevance frames) and file list.
 
 The same arguments (and torch version) give the same files: frames are drawn with a numpy
 generator, the corruption with a torch generator, both seeded, in chunks of a fixed size.
@@ -91,13 +92,25 @@ def run(args) -> int:
 
 
 def build_benchset(corpus, out, noise: str, frames: int = DEFAULT_FRAMES, split: str | None = DEFAULT_SPLIT,
-                   seed: int = DEFAULT_SEED, layout: str = DEFAULT_LAYOUT, body: str | None = None) -> dict:
+                   seed: int = DEFAULT_SEED, layout: str = DEFAULT_LAYOUT, body: str | None = None,
+                   select=None, selection: dict | None = None) -> dict:
+    """Write a benchset (module text). ``select``: which frames, as a function of the split's
+    ``MotionSource`` (every frame) returning indices into it (e.g. the highest-relevance frames:
+    ``training/balance`` tail-bench), instead of ``frames`` drawn at random; ``selection``: a record
+    of how they were chosen, kept in bench.json."""
     body_model = load_body(body)
     layout_obj = load_layout(layout, body_model)
     source = MotionSource(corpus, split=split)
-    rng = np.random.default_rng(seed)
-    count = min(int(frames), len(source))
-    picked = np.sort(rng.choice(len(source), size=count, replace=False))
+    if select is None:
+        rng = np.random.default_rng(seed)
+        count = min(int(frames), len(source))
+        picked = np.sort(rng.choice(len(source), size=count, replace=False))
+        selection = {"kind": "random", **(selection or {})}
+    else:
+        picked = np.unique(np.asarray(select(source), dtype=np.int64))
+        count = len(picked)
+        if not count or picked[0] < 0 or picked[-1] >= len(source):
+            raise ValueError(f"frame selection gives {count} frames, indices must lie in [0, {len(source)})")
     config = preset(noise, augment=AugmentConfig.none())
     synth = Synthesizer(body_model, layout_obj, config, motion=source, seed=seed)
     out = Path(out)
@@ -118,7 +131,8 @@ def build_benchset(corpus, out, noise: str, frames: int = DEFAULT_FRAMES, split:
                    "input_labels": synth.input_labels},
         "body": {"name": body_model.name, "path": body_model.source_path},
         "corpus": str(Path(corpus).resolve()), "split": split, "clips": len(source.clip_ids),
-        "frames": int(count), "cloud_capacity": synth.cloud_capacity, "chunk_frames": CHUNK_FRAMES,
+        "frames": int(count), "selection": selection or {}, "cloud_capacity": synth.cloud_capacity,
+        "chunk_frames": CHUNK_FRAMES,
         "files": files, "torch": torch.__version__,
     }
     (out / BENCH_FILE).write_text(json.dumps(meta, indent=1) + "\n")

@@ -121,9 +121,10 @@ def clip_panels(body: BodyModel, clip: ClipView, fractions=FRAME_FRACTIONS, side
     return panels
 
 
-def render_tile(body: BodyModel, clip: ClipView, panel_size: int) -> np.ndarray:
-    """One clip's panels in a row with its caption above."""
-    row = render_panels(clip_panels(body, clip), panel_size=panel_size)
+def render_tile(body: BodyModel, clip: ClipView, panel_size: int, fractions=FRAME_FRACTIONS,
+                side_view: bool = True) -> np.ndarray:
+    """One clip's panels in a row with its caption above (``fractions``, ``side_view``: ``clip_panels``)."""
+    row = render_panels(clip_panels(body, clip, fractions, side_view), panel_size=panel_size)
     caption = np.empty((LABEL_HEIGHT, row.shape[1], 3), dtype=np.uint8)
     caption[:] = BACKGROUND
     draw_text(caption, clip.title, 2, 2)
@@ -134,11 +135,11 @@ def render_tile(body: BodyModel, clip: ClipView, panel_size: int) -> np.ndarray:
 
 
 def render_sheet(body: BodyModel, clips: list[ClipView], panel_size: int = 96, columns: int = 3,
-                 progress=None) -> np.ndarray:
+                 progress=None, fractions=FRAME_FRACTIONS, side_view: bool = True) -> np.ndarray:
     """Tiles in a grid, ``columns`` clips per row."""
     tiles = []
     for clip in clips:
-        tiles.append(render_tile(body, clip, panel_size))
+        tiles.append(render_tile(body, clip, panel_size, fractions, side_view))
         if progress is not None:
             progress()
     if not tiles:

@@ -31,13 +31,20 @@ NUM_SMPL_JOINTS = 24
 @dataclass
 class MotionFrames:
     """A batch of frames: poses (B, 24, 3), trans (B, 3), betas (B, S) float32; clip (B,) index
-    into the source's ``clip_ids``; frame (B,) index within the clip (-1 for generated poses)."""
+    into the source's ``clip_ids``; frame (B,) index within the clip (-1 for generated poses);
+    weights (B,) float32 per-sample loss weights (``SynthBatch.weights``; ones when not given, the
+    relevance weights of ``training/balance`` otherwise)."""
 
     poses: np.ndarray
     trans: np.ndarray
     betas: np.ndarray
     clip: np.ndarray
     frame: np.ndarray
+    weights: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.weights is None:
+            self.weights = np.ones(len(self.poses), dtype=np.float32)
 
 
 class MotionSource:

@@ -78,7 +78,7 @@ class SynthBatch:
     shifted: torch.Tensor  # (B,) markers shifted
     clip: torch.Tensor  # (B,) clip index in the motion source (0 for random poses)
     frame: torch.Tensor  # (B,) frame within the clip (-1 for random poses)
-    weights: torch.Tensor  # (B,) per-sample loss weights; 1 for now (relevance weighting hooks in here)
+    weights: torch.Tensor  # (B,) per-sample loss weights: ``MotionFrames.weights`` (ones unless a source sets them)
     landmark_labels: list[str]
     input_labels: list[str]
     num_markers: int  # landmarks [0, num_markers) are the layout's markers, the rest its joints
@@ -247,7 +247,7 @@ class Synthesizer:
             betas=betas, poses=pose,
             trans=trans, flipped=flipped, shape_augmented=shape_augmented, yaw=yaw, occluded=bad.occluded,
             ghosts=bad.ghost_count, shifted=bad.shifted, clip=long(frames.clip), frame=long(frames.frame),
-            weights=torch.ones(batch, device=dev), landmark_labels=list(self.landmark_labels),
+            weights=_frame_weights(frames, batch, dev), landmark_labels=list(self.landmark_labels),
             input_labels=list(self.input_labels), num_markers=self.layout.num_markers)
 
     # ------------------------------------------------------------------------------------ helpers
@@ -281,6 +281,14 @@ class Synthesizer:
         labels = torch.where(valid, torch.gather(labels, 1, order), torch.full_like(labels, PAD_LABEL))
         points = torch.where(valid[..., None], points, torch.full_like(points, float("nan")))
         return points, valid, labels
+
+
+def _frame_weights(frames: MotionFrames, batch: int, device) -> torch.Tensor:
+    """The frames' loss weights (ones for frame sources that carry none)."""
+    weights = getattr(frames, "weights", None)
+    if weights is None:
+        return torch.ones(batch, device=device)
+    return torch.as_tensor(np.asarray(weights), dtype=torch.float32, device=device).reshape(batch)
 
 
 def _fit_betas(betas: torch.Tensor, num_betas: int) -> torch.Tensor:
