@@ -177,3 +177,21 @@ def test_gpu_train_smoke_on_cpu(tmp_path, tiny_corpus, bench_dir):
         assert report["runs"][name]["parity_max_abs"] <= 1e-4
         assert np.isfinite(report["runs"][name]["evaluation"]["joints"]["rmse_mm"])
         assert report["runs"][name]["summary"]["corpus"] == str(tiny_corpus)
+
+
+def test_flat_landmarks_names_dead_channels():
+    """A landmark predicted at one fixed point over all frames is a dead heatmap channel."""
+    from training.train import flat_landmarks
+
+    rng = np.random.default_rng(0)
+    pred = rng.uniform(0.2, 0.8, (32, 3, 3))
+    pred[:, 1] = 0.5  # uniform softmax: the centre of mass sits at the cube centre
+    assert flat_landmarks(pred, ["LANK", "RANK", "C7"]) == ["RANK"]
+    assert flat_landmarks(pred[:, [0, 2]], ["LANK", "C7"]) == []
+
+
+def test_realtime_head_has_no_relu():
+    """The shipped preset keeps the head linear (the paper's ReLU head lost channels to dead units)."""
+    from training.models import MODEL_PRESETS
+
+    assert MODEL_PRESETS["realtime"].head_relu is False and MODEL_PRESETS["paper"].head_relu is True

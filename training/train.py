@@ -281,10 +281,25 @@ def predict_norm(net: LandmarkNet, depth: np.ndarray, device, batch_size: int = 
     return np.concatenate(outs), np.concatenate(sigmas)
 
 
-def evaluate_val(net: LandmarkNet, val: ValSet, device, num_markers: int, batch_size: int = 64) -> dict:
+# A landmark whose prediction moves less than this (normalized units, std over the validation
+# frames) is "flat": its heatmap channel is dead (constant logits, uniform softmax, centre of mass
+# pinned at the cube centre). Live landmarks move ~0.1-0.3 with the pose.
+FLAT_LANDMARK_STD = 1e-3
+
+
+def evaluate_val(net: LandmarkNet, val: ValSet, device, num_markers: int, batch_size: int = 64,
+                 with_predictions: bool = False):
+    """Metrics on the validation set (and, with ``with_predictions``, the normalized predictions)."""
     pred_norm, _ = predict_norm(net, val.depth, device, batch_size)
     pred = render.NormalizationParams(val.centre, val.scale).invert(pred_norm)
-    return landmark_metrics(pred, val.landmarks, num_markers)
+    metrics = landmark_metrics(pred, val.landmarks, num_markers)
+    return (metrics, pred_norm) if with_predictions else metrics
+
+
+def flat_landmarks(pred_norm: np.ndarray, labels: list[str]) -> list[str]:
+    """The landmarks whose predictions do not move over the frames (dead heatmap channels)."""
+    spread = np.asarray(pred_norm, dtype=np.float64).std(axis=0).max(axis=-1)  # (L,)
+    return [labels[k] for k in np.flatnonzero(spread < FLAT_LANDMARK_STD)]
 
 
 # ------------------------------------------------------------------------------------- trainer
@@ -557,12 +572,19 @@ class Trainer:
         self.sync_buffers()
         metrics, improved = None, False
         if self.is_main:
-            metrics = evaluate_val(self.net, self.val_set, self.device, self.spec.num_markers, self.cfg.val.batch_size)
+            metrics, pred_norm = evaluate_val(self.net, self.val_set, self.device, self.spec.num_markers,
+                                              self.cfg.val.batch_size, with_predictions=True)
             row = {"step": self.step, "samples": self.samples_seen, "epoch": self.epoch,
                    "elapsed_s": round(self.elapsed(), 2)}
             for group, values in metrics.items():
                 for key in ("rmse_mm", "jpe_mm", "pck1", "pck3", "pck7", "rmse3"):
                     row[f"{group}_{key}"] = values[key]
+            flat = flat_landmarks(pred_norm, self.spec.landmark_labels)
+            if flat:  # a dead channel never recovers: say so now, not after two hours
+                from tqdm import tqdm
+
+                tqdm.write(f"warning: step {self.step}: {len(flat)} landmark(s) predicted at one fixed point "
+                           f"(dead heatmap channels): {', '.join(flat)}")
             self.val_history.append(row)
             _append_csv(self.out / VAL_LOG, row)
             if self.tb is not None:

@@ -95,7 +95,10 @@ class UNetConfig:
 # (chosen with training/bench_models.py: see training/models/README.md for the table).
 MODEL_PRESETS: dict[str, UNetConfig] = {
     "paper": UNetConfig(resolution=160, widths=(32, 64, 128, 256, 512)),
-    "realtime": UNetConfig(resolution=64, widths=(16, 32, 64, 128, 256), norm_order="bn_relu", logit_scale=4.0),
+    # head_relu=False: with the paper's ReLU head, 5 of 65 heatmap channels died within 750 CPU steps
+    # (all-zero logits, uniform softmax, centre of mass stuck at the cube centre: ankles off by 75 cm).
+    "realtime": UNetConfig(resolution=64, widths=(16, 32, 64, 128, 256), norm_order="bn_relu", logit_scale=4.0,
+                           head_relu=False),
     # Candidates measured against each other by bench_models.py.
     "rt64_16": UNetConfig(resolution=64, widths=(16, 32, 64, 128, 256)),
     "rt64_8": UNetConfig(resolution=64, widths=(8, 16, 32, 64, 128)),
