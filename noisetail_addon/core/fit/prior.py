@@ -48,6 +48,18 @@ class PosePriorError(ValueError):
     pass
 
 
+def read_prior_arrays(path: Path, expected_format: str, kind: str) -> dict:
+    """Every array of a prior file, checked to be of ``expected_format`` (errors name the file)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {key: data[key] for key in data.files}
+    except (OSError, ValueError) as exc:
+        raise PosePriorError(f"{path}: cannot read pose prior ({exc})") from exc
+    if str(arrays.get("format", "")) != expected_format:
+        raise PosePriorError(f"{path}: not a NoiseTail {kind} (format {arrays.get('format')!s})")
+    return arrays
+
+
 class GaussianPosePrior:
     """Gaussian mixture over the body-joint axis-angles, as a latent prior (see the module text)."""
 
@@ -84,13 +96,7 @@ class GaussianPosePrior:
     @classmethod
     def load(cls, path: str | Path) -> "GaussianPosePrior":
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {key: data[key] for key in data.files}
-        except (OSError, ValueError) as exc:
-            raise PosePriorError(f"{path}: cannot read pose prior ({exc})") from exc
-        if str(arrays.get("format", "")) != PRIOR_FORMAT:
-            raise PosePriorError(f"{path}: not a NoiseTail pose prior (format {arrays.get('format')!s})")
+        arrays = read_prior_arrays(path, PRIOR_FORMAT, "pose prior")
         return cls(arrays["means"], arrays["covariances"], arrays["weights"], arrays["joints"],
                    name=path.stem, notice=str(arrays.get("notice", "")), source=str(arrays.get("source", "")))
 

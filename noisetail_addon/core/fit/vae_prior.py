@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle, skew
-from .prior import ASSET_PRIORS, BODY_JOINTS, PosePriorError
+from .prior import ASSET_PRIORS, BODY_JOINTS, PosePriorError, read_prior_arrays
 from .so3 import left_jacobian, left_jacobian_inverse
 
 VAE_PRIOR_FORMAT = "noisetail-vae-prior-1"
@@ -105,13 +105,7 @@ class VAEPosePrior:
     @classmethod
     def load(cls, path: str | Path) -> "VAEPosePrior":
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {key: data[key] for key in data.files}
-        except (OSError, ValueError) as exc:
-            raise PosePriorError(f"{path}: cannot read pose prior ({exc})") from exc
-        if str(arrays.get("format", "")) != VAE_PRIOR_FORMAT:
-            raise PosePriorError(f"{path}: not a NoiseTail VAE pose prior (format {arrays.get('format')!s})")
+        arrays = read_prior_arrays(path, VAE_PRIOR_FORMAT, "VAE pose prior")
         pairs = lambda part, count: [(arrays[f"{part}_weight_{i}"], arrays[f"{part}_bias_{i}"])  # noqa: E731
                                      for i in range(count)]
         return cls(pairs("encoder", int(arrays["encoder_layers"])),
