@@ -315,8 +315,14 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
         layout_name=layout.name, joint_names=list(body.joint_names), source_path=take.source_path,
         confidences=confidences)
     result.report = build_report(result, fit, mode, opts, timings, time.perf_counter() - started,
-                                 interrupted=fit.interrupted, cancelled=cancel is not None and cancel.is_set())
+                                 interrupted=fit.interrupted, cancelled=cancel is not None and cancel.is_set(),
+                                 model_name=_model_name(model))
     return result
+
+
+def _model_name(model) -> str | None:
+    path = getattr(model, "path", None)
+    return Path(path).name if path is not None else (None if model is None else type(model).__name__)
 
 
 def _hold_fill(poses: np.ndarray, trans: np.ndarray, solved: np.ndarray) -> None:
@@ -334,7 +340,7 @@ def _hold_fill(poses: np.ndarray, trans: np.ndarray, solved: np.ndarray) -> None
 
 
 def build_report(result: SolveResult, fit, mode: str, opts: SolveOptions, timings: dict, wall: float,
-                 interrupted: bool = False, cancelled: bool = False) -> dict:
+                 interrupted: bool = False, cancelled: bool = False, model_name: str | None = None) -> dict:
     status = result.status
     reasons, counts = np.unique(status, return_counts=True)
     solved = result.solved
@@ -356,6 +362,8 @@ def build_report(result: SolveResult, fit, mode: str, opts: SolveOptions, timing
         "fit_cpu_ms_per_frame": (timings.get("frames_cpu_s", 0.0) / solved_count * 1e3) if solved_count else None,
         "fps": (solved_count / wall) if wall > 0 else None, "interrupted": bool(interrupted),
         "cancelled": bool(cancelled), "partial": bool(interrupted or cancelled),
+        "model": model_name,
+        "landmarks_ms_per_frame": (timings.get("landmarks_s", 0.0) / len(status) * 1e3) if len(status) else None,
     }
     return report
 
@@ -368,6 +376,8 @@ def format_report(report: dict) -> str:
     if report["residual_median_mm"] is not None:
         lines.append(f"landmark residual: median {report['residual_median_mm']:.1f} mm, "
                      f"p95 {report['residual_p95_mm']:.1f} mm; sigma median {report['sigma_median_mm']:.1f} mm")
+    if report.get("model"):
+        lines.append(f"landmarks: {report['model']}, {report['landmarks_ms_per_frame']:.2f} ms/frame (batched)")
     ms = report.get("fit_ms_per_frame")
     lines.append(f"time {report['wall_s']:.1f} s ({report['fps']:.1f} frames/s overall"
                  + (f"; fit {ms:.2f} ms/frame wall, {report['fit_cpu_ms_per_frame']:.2f} ms/frame CPU)" if ms else ")"))
