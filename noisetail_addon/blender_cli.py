@@ -131,7 +131,7 @@ def solve_one(take_path: Path, blend_path: Path, args, npz_path: Path | None = N
         row.update(summary)
         row.update({"status": "ok", "blend": written["path"], "blend_seconds": written["seconds"]})
         if npz_path is not None:
-            from .blender.amass import write_amass_npz
+            from .core.export_amass import write_amass_npz
 
             row["npz"] = str(write_amass_npz(npz_path, motion, body))
         if args.synthetic_motion:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from noisetail_addon.blender import convert
-from noisetail_addon.blender.amass import amass_arrays
+from noisetail_addon.core.export_amass import amass_arrays
 from noisetail_addon.blender.motion import SolvedMotion, as_solved_motion, synthetic_motion
 from noisetail_addon.blender.solve_job import SolveJob, SolveRequest, summarize, summary_line
 from noisetail_addon.core.body import load_body

@@ -141,7 +141,8 @@ def test_cli_solves_raw_clouds_with_the_shipped_model(tmp_path):
 def test_solve_labeled_first_frames_of_01_01(c3d_01_01, tmp_path, capsys):
     out, report = tmp_path / "s.npz", tmp_path / "s.json"
     rc = _cli(["solve", str(c3d_01_01), "--labeled", "--frames", "0:60", "-o", str(out), "--json", str(report),
-               "--bvh", str(tmp_path / "s.bvh"), "--preview", str(tmp_path / "s.png"), "--quiet"])
+               "--bvh", str(tmp_path / "s.bvh"), "--preview", str(tmp_path / "s.png"),
+               "--amass", str(tmp_path / "amass.npz"), "--quiet"])
     assert rc == 0
     data = json.loads(report.read_text())
     assert data["frames_solved"] == 60 and data["mode"] == "labeled"
@@ -149,6 +150,11 @@ def test_solve_labeled_first_frames_of_01_01(c3d_01_01, tmp_path, capsys):
     result = SolveResult.load(out)
     assert result.mocap_framerate == 120.0 and np.all(np.diff(result.frames) == 1)  # the file's own frame numbers
     assert (tmp_path / "s.bvh").exists() and (tmp_path / "s.png").exists()
+    with np.load(tmp_path / "amass.npz") as amass:  # AMASS convention: Z up, (F, 72) poses
+        assert amass["poses"].shape == (60, 72) and float(amass["mocap_framerate"]) == 120.0
+        pelvis_rest = load_body(str(result.body_path) or None).rest_joints(result.betas)[0, 0]
+        pelvis_height_core = result.trans[:, 1] + pelvis_rest[1]  # Y up in NoiseTail's result
+        np.testing.assert_allclose(amass["trans"][:, 2] + pelvis_rest[2], pelvis_height_core, atol=1e-5)
 
 
 def test_evaluate_real_labeled_on_01_01(c3d_01_01):

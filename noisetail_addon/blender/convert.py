@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.io.axes import CORE_TO_Z_UP
 from ..core.rotations import matrix_to_quaternion, quaternion_to_matrix
 
-# core (x, y, z) -> Blender (x, -z, y)
-CORE_TO_BLENDER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+# core (x, y, z) -> Blender (x, -z, y): Blender is Z up
+CORE_TO_BLENDER = CORE_TO_Z_UP
 BLENDER_TO_CORE = CORE_TO_BLENDER.T
 
 

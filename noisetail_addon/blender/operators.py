@@ -517,7 +517,7 @@ class NOISETAIL_OT_export_npz(_ResultExport, bpy.types.Operator, ExportHelper):
         description="Write the betas currently set on the body's shape keys")
 
     def execute(self, context):
-        from .amass import write_amass_npz
+        from ..core.export_amass import write_amass_npz
         from .armature import shape_from_keys
         from .convert import from_blender
 

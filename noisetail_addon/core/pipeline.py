@@ -458,6 +458,7 @@ def add_solve_parser(subcommands):
     p.add_argument("--frames", default=None, help="frame range start:stop of the take")
     p.add_argument("--json", default=None, help="write the report as JSON")
     p.add_argument("--bvh", default=None, help="also write the solved skeleton as BVH")
+    p.add_argument("--amass", default=None, help="also write an AMASS-convention .npz (Z up, solved frames only)")
     p.add_argument("--preview", default=None, help="PNG of a few solved frames (mesh + landmarks)")
     p.add_argument("--method", default="noise_aware", choices=("noise_aware", "plain", "barron"))
     p.add_argument("--use", default="both", choices=("both", "markers", "joints"))
@@ -514,6 +515,10 @@ def run_solve_command(args) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result.report, indent=1) + "\n")
         print(f"wrote {args.json}")
+    if args.amass:
+        from .export_amass import write_amass_npz
+        write_amass_npz(args.amass, result, _resolve_body(args.body if args.body else (result.body_path or None)))
+        print(f"wrote {args.amass}")
     if args.bvh:
         from .export_bvh import write_bvh
         write_bvh(args.bvh, result, body=args.body)

@@ -16,6 +16,9 @@ from __future__ import annotations
 import numpy as np
 
 CORE_UNITS = "m"
+# Core (Y up) -> Z up as a matrix, (x, y, z) -> (x, -z, y): what ``from_core(..., "z")`` does, for
+# rotations (AMASS export, Blender's axes).
+CORE_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 CORE_UP_AXIS = "y"
 UP_AXES = ("y", "z")
 
