@@ -156,6 +156,12 @@ def test_jacobians_match_finite_differences():
     full = prior.precision(prior.select(theta), theta)
     assert blocks.shape == (3, 21, 63, 3)
     np.testing.assert_allclose(blocks[:, 4, :, 1], full[:, :, 3 * 4 + 1])
+    # The full prior residual [z, c (theta - G(z))] (the decoder's part) against finite differences.
+    assert prior.reconstruction_weight > 0 and z.shape == (3, 8 + 63)
+    numeric = np.stack([(prior.residual(theta + eps * e) - prior.residual(theta - eps * e)) / (2 * eps)
+                        for e in np.eye(63)], axis=-1)
+    full_jac = prior.residual_jacobian(theta)
+    assert full_jac.shape == (3, 8 + 63, 63) and np.abs(full_jac - numeric).max() <= 1e-5 * np.abs(numeric).max()
 
 
 def test_fitter_energy_gradient_with_the_vae_prior():

@@ -34,11 +34,15 @@ its format field.
 
 Measured (the shipped ``assets/priors/rvposer.npz``: defaults, 15,000 steps, 8 min on one CPU
 thread, 35,102 mirrored train poses): val mean joint error 19.3 mm, KL 66 nats; FID of samples vs
-val 0.159 (real val vs train: 0.113), DIV 1.09 (real: 1.35). In the fitter (encoder-mean penalty,
-``training.fit_compare`` on 100 val-benchset frames, both noises, ours_mj) it trails the GMM: RMSE
-14.7 vs 13.2 mm, MAE 38.6 vs 12.3 deg, nearly independent of lambda_z (0.003-0.05): |z(theta)|^2
-hardly constrains the directions the encoder is insensitive to (e.g. bone twist). The GMM stays
-the default; decoder-space fitting (theta = G(z)) is the untried alternative.
+val 0.159 (real val vs train: 0.113), DIV 1.09 (real: 1.35). In the fitter
+(``core.fit.vae_prior``; ``training.fit_compare`` on 100 frames of the val benchset, both noises,
+ours_mj, lambda_z 0.01) the encoder-mean penalty |z(theta)|^2 alone trails the GMM (RMSE 15.4 vs
+13.7 mm, MAE 31.3 vs 11.6 deg): it hardly constrains directions the encoder is insensitive to
+(bone twist). Adding the decoder's reconstruction residual c (theta - G(z(theta))) fixes that:
+c = 10: 12.9 mm / 11.1 deg, c = 30 (the default): 11.4 mm / 7.3 deg, c = 100: 14.3 mm / 9.8 deg
+-- better than the GMM on these frame fits. On the labeled real take (the example, 1,200 frames)
+it fits the recorded markers worse (median residual 6.3 vs 3.5 mm) at 3x the time per frame, so
+the GMM stays the default and ``--prior noisetail_addon/assets/priors/rvposer.npz`` is the option.
 """
 
 from __future__ import annotations

@@ -8,6 +8,12 @@ encoder MLP and the axis-angle -> rotation-matrix derivative ``dR/dtheta_i = [J_
 (``so3.left_jacobian``). The decoder ``theta(z)`` (6D per joint, Gram-Schmidt, log map) and its
 Jacobian ``dtheta/dz`` (B, 63, 32) serve the latent view (sampling, warm starts).
 
+The decoder serves the fitter too: with ``reconstruction_weight`` c > 0 the prior residual is
+``[z(theta), c (theta - G(z(theta)))]`` -- the latent code *and* how far the pose lies off the
+decoder's manifold. The encoder alone is insensitive to some directions (it maps a forearm twist
+and its absence to nearly one z), so |z|^2 cannot penalise them; the reconstruction residual can.
+Its Jacobian is ``c (I - dG/dz dz/dtheta)``.
+
 ``VAEPosePrior`` is a drop-in for ``prior.GaussianPosePrior`` in ``noise_aware.BodyFitter``: one
 "component" (``select`` -> 0, ``component_cost`` 0), ``residual`` = z, ``gradient_direction`` =
 J^T z and ``precision_blocks`` = J^T J per frame in the Gaussian prior's block layout.
@@ -37,6 +43,9 @@ DEFAULT_VAE_PRIOR_FILE = ASSET_PRIORS / "rvposer.npz"
 INPUT_REPRS = ("matrix", "6d")
 # Gram-Schmidt divides by the column norms: keep them off zero (a degenerate 6D output).
 MIN_COLUMN_NORM = 1e-8
+# c of the reconstruction residual c (theta - G(z(theta))) (1/rad), chosen on 100 val-benchset frames
+# (training.fit_compare, both noises, ours_mj; see training/README.md "The pose prior").
+RECONSTRUCTION_WEIGHT = 30.0
 
 
 # ---------------------------------------------------------------------------- rotation pieces
@@ -80,7 +89,7 @@ class VAEPosePrior:
 
     def __init__(self, encoder_layers, encoder_mean, decoder_layers, activation_slope: float,
                  joints=BODY_JOINTS, input_repr: str = "matrix", name: str = "rvposer", notice: str = "",
-                 source: str = ""):
+                 source: str = "", reconstruction_weight: float = RECONSTRUCTION_WEIGHT):
         as64 = lambda pair: (np.asarray(pair[0], np.float64), np.asarray(pair[1], np.float64))  # noqa: E731
         self.encoder_layers = [as64(p) for p in encoder_layers]
         self.encoder_mean = as64(encoder_mean)
@@ -97,13 +106,14 @@ class VAEPosePrior:
         if self.decoder_layers[-1][0].shape[0] != 6 * len(self.joints):
             raise PosePriorError("decoder must output 6D per joint")
         self.name, self.notice, self.source = name, notice, source
+        self.reconstruction_weight = float(reconstruction_weight)
         # One discrete state, no per-state cost: the fitter's max-mixture code then reduces to |z|^2.
         self.component_cost = np.zeros(1)
         self._jacobian_cache: tuple[np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ file
     @classmethod
-    def load(cls, path: str | Path) -> "VAEPosePrior":
+    def load(cls, path: str | Path, reconstruction_weight: float = RECONSTRUCTION_WEIGHT) -> "VAEPosePrior":
         path = Path(path)
         arrays = read_prior_arrays(path, VAE_PRIOR_FORMAT, "VAE pose prior")
         pairs = lambda part, count: [(arrays[f"{part}_weight_{i}"], arrays[f"{part}_bias_{i}"])  # noqa: E731
@@ -112,7 +122,7 @@ class VAEPosePrior:
                    (arrays["encoder_mean_weight"], arrays["encoder_mean_bias"]),
                    pairs("decoder", int(arrays["decoder_layers"])), float(arrays["activation_slope"]),
                    arrays["joints"], str(arrays["input_repr"]), name=path.stem, notice=str(arrays.get("notice", "")),
-                   source=str(arrays.get("source", "")))
+                   source=str(arrays.get("source", "")), reconstruction_weight=reconstruction_weight)
 
     def save(self, path: str | Path, joint_names=None) -> None:
         """Float32 weights (the network trains in float32: nothing is lost but the BN folding's rounding)."""
@@ -219,13 +229,24 @@ class VAEPosePrior:
         angles = matrix_to_axis_angle(rot)
         return (left_jacobian_inverse(angles) @ omega).reshape(batch, 3 * joints, self.latent_dim)
 
+    def prior_residual_jacobian(self, theta: np.ndarray) -> np.ndarray:
+        """d residual / d theta: the encoder Jacobian (B, D, 63), with the reconstruction rows
+        c (I - dG/dz dz/dtheta) below it when ``reconstruction_weight`` > 0 (B, D + 63, 63)."""
+        jac = self.encoder_jacobian(theta)
+        if self.reconstruction_weight <= 0:
+            return jac
+        z = self.encode_mean(theta)
+        through = np.matmul(self.decoder_jacobian(z), jac)  # (B, 63, 63)
+        rows = self.reconstruction_weight * (np.eye(self.dim)[None] - through)
+        return np.concatenate([jac, rows], axis=1)
+
     def _jacobian(self, theta: np.ndarray) -> np.ndarray:
-        """The encoder Jacobian at ``theta``, reused while the fitter asks at the same pose (its
+        """The residual's Jacobian at ``theta``, reused while the fitter asks at the same pose (its
         gradient and Gauss-Newton blocks come from one linearisation)."""
         cache = self._jacobian_cache
         if cache is not None and cache[0].shape == theta.shape and np.array_equal(cache[0], theta):
             return cache[1]
-        jac = self.encoder_jacobian(theta)
+        jac = self.prior_residual_jacobian(theta)
         self._jacobian_cache = (np.array(theta, copy=True), jac)
         return jac
 
@@ -240,8 +261,12 @@ class VAEPosePrior:
         return np.zeros(len(theta), dtype=np.int64)
 
     def residual(self, theta: np.ndarray, component: np.ndarray | None = None) -> np.ndarray:
-        """z(theta) (B, D): the encoder mean."""
-        return self.encode_mean(theta)
+        """z(theta) (B, D), the encoder mean, then c (theta - G(z)) (B, 63) when c > 0."""
+        z = self.encode_mean(theta)
+        if self.reconstruction_weight <= 0:
+            return z
+        off_manifold = np.asarray(theta, np.float64).reshape(len(theta), -1) - self.decode(z)
+        return np.concatenate([z, self.reconstruction_weight * off_manifold], axis=1)
 
     def residual_jacobian(self, theta: np.ndarray, component: np.ndarray | None = None) -> np.ndarray:
         return self._jacobian(self._need_theta(theta))
@@ -265,7 +290,7 @@ class VAEPosePrior:
         return (self.residual(theta) ** 2).sum(-1)
 
     def encode(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.residual(theta), self.select(theta)
+        return self.encode_mean(theta), self.select(theta)
 
     def sample(self, count: int, rng: np.random.Generator) -> np.ndarray:
         """(count, 63) poses decoded from z ~ N(0, I)."""
