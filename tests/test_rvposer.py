@@ -244,3 +244,10 @@ def test_shipped_vae_prior_loads_with_its_notice():
     assert isinstance(prior, VAEPosePrior) and prior.latent_dim == 32 and list(prior.joints) == list(range(1, 22))
     assert "mocap.cs.cmu.edu" in prior.notice and "EIA-0196217" in prior.notice
     assert prior.decode(np.zeros((1, 32))).shape == (1, 63)
+
+
+def test_shipped_priors_load_by_name():
+    from noisetail_addon.core.fit.prior import GaussianPosePrior
+
+    assert isinstance(load_pose_prior("rvposer"), VAEPosePrior)
+    assert isinstance(load_pose_prior("pose_gmm"), GaussianPosePrior)

@@ -462,7 +462,8 @@ def add_solve_parser(subcommands):
     p.add_argument("--preview", default=None, help="PNG of a few solved frames (mesh + landmarks)")
     p.add_argument("--method", default="noise_aware", choices=("noise_aware", "plain", "barron"))
     p.add_argument("--use", default="both", choices=("both", "markers", "joints"))
-    p.add_argument("--prior", default=None, help="pose prior .npz or 'isotropic' (default: shipped)")
+    p.add_argument("--prior", default=None, help="pose prior: .npz, a shipped name ('pose_gmm', 'rvposer': the VAE) "
+                   "or 'isotropic' (default: pose_gmm)")
     p.add_argument("--window", type=int, default=1, help="frames sharing one sigma per landmark")
     p.add_argument("--smooth", type=float, default=0.0, help="temporal smoothness weight (0: off)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

@@ -42,7 +42,7 @@ ours_mj, lambda_z 0.01) the encoder-mean penalty |z(theta)|^2 alone trails the G
 c = 10: 12.9 mm / 11.1 deg, c = 30 (the default): 11.4 mm / 7.3 deg, c = 100: 14.3 mm / 9.8 deg
 -- better than the GMM on these frame fits. On the labeled real take (the example, 1,200 frames)
 it fits the recorded markers worse (median residual 6.3 vs 3.5 mm) at 3x the time per frame, so
-the GMM stays the default and ``--prior noisetail_addon/assets/priors/rvposer.npz`` is the option.
+the GMM stays the default and ``solve --prior rvposer`` is the option.
 """
 
 from __future__ import annotations

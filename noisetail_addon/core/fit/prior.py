@@ -188,7 +188,8 @@ def prior_file_format(path: str | Path) -> str:
 
 
 def load_pose_prior(path: str | Path | None = None):
-    """The prior at ``path`` (default: the shipped ``pose_gmm.npz``), else the isotropic one.
+    """The prior at ``path`` or a shipped one by name ("pose_gmm", "rvposer"; default: the shipped
+    ``pose_gmm.npz``, else the isotropic one).
 
     A Gaussian mixture file (``noisetail-pose-prior-1``) gives a ``GaussianPosePrior``, a VAE
     file (``noisetail-vae-prior-1``) a ``vae_prior.VAEPosePrior``; "isotropic" the fallback."""
@@ -198,6 +199,9 @@ def load_pose_prior(path: str | Path | None = None):
         path = DEFAULT_PRIOR_FILE
     if str(path) == "isotropic":
         return GaussianPosePrior.isotropic()
+    shipped = ASSET_PRIORS / f"{path}.npz"
+    if not Path(path).suffix and shipped.exists():  # a shipped prior by name: "pose_gmm", "rvposer"
+        path = shipped
     from .vae_prior import VAE_PRIOR_FORMAT, VAEPosePrior  # it imports this module
 
     if prior_file_format(path) == VAE_PRIOR_FORMAT:
