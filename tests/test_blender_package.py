@@ -130,7 +130,7 @@ def child_installed(zip_path, tmp):
     body = checks.sub(nt, "core.body").load_body(None)
 
     has_pipeline = importlib.util.find_spec(f"{nt.__name__}.core.pipeline") is not None
-    if has_pipeline:  # a labeled take: the pipeline solves it from its labels (no model ships yet)
+    if has_pipeline:  # a labeled take: AUTO solves it with the shipped model (without one, from its labels)
         checks.synthetic_labeled_take(nt, body, tmp / "take.c3d", num_frames=24, seed=5)
     else:
         checks.synthetic_take(nt, body, tmp / "take.c3d", num_frames=24, seed=5)

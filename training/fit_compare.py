@@ -5,7 +5,7 @@
 
 Each benchmark frame is fitted on its own (shape, pose and translation per frame, cold start, as
 the paper fits TH2 scans) to noisy landmarks, and the fitted body is compared with the frame's
-ground-truth body. Noise (NoiseTail's stand-ins, since no landmark model ships yet):
+ground-truth body. Noise (stand-ins for the two noises, plus the real model with ``--model``):
 
 * ``nd`` — noise on the data: the benchmark's own input corruption (``training.data benchset``:
   occlusion, shift, jitter of the *markers*; ghosts do not apply to labeled landmarks) and, for
