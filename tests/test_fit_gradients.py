@@ -25,14 +25,23 @@ def _landmarks(with_posedirs=False):
     return body, LayoutLandmarks(body, layout)
 
 
-def test_fast_forward_matches_layout_landmarks():
+def test_landmark_forward_matches_the_full_mesh_and_its_shape_cache_follows_the_shape():
+    """The support-only forward (cached shaped support, one BLAS skinning product) puts the markers'
+    vertices where the full-mesh forward puts them; switching shapes never reuses a stale cache."""
     for posedirs in (False, True):
         body, marks = _landmarks(posedirs)
         rng = np.random.default_rng(1)
-        betas, pose, trans = rng.normal(size=NUM_BETAS), random_pose(rng, 3, 0.5), rng.normal(size=(3, 3))
-        a, b = marks.compute(betas, pose, trans), FastLandmarks(marks).compute(betas, pose, trans)
-        np.testing.assert_allclose(a.landmarks, b.landmarks, atol=1e-12)
-        np.testing.assert_allclose(a.normals, b.normals, atol=1e-12)
+        pose, trans = random_pose(rng, 3, 0.5), rng.normal(size=(3, 3))
+        shapes = [rng.normal(size=NUM_BETAS), rng.normal(size=NUM_BETAS)]
+        for betas in (shapes[0], shapes[1], shapes[0], np.stack([shapes[0], shapes[1], shapes[0]])):
+            result = marks.compute(betas, pose, trans)
+            full = body.forward(betas, pose, trans, vertex_ids="all")
+            np.testing.assert_allclose(result.body.vertices, full.vertices[:, marks.support_vertices], atol=1e-12)
+            surface = result.markers - marks.distances[None, :, None] * result.normals
+            offsets = np.einsum("bmrc,mc->bmr", np.einsum("mj,bjrc->bmrc", body.weights[marks.marker_vertices],
+                                                          full.skinning[..., :3]), marks.offsets)
+            np.testing.assert_allclose(surface - offsets, full.vertices[:, marks.marker_vertices], atol=1e-12)
+        assert FastLandmarks(marks).compute(shapes[1], pose, trans).landmarks.shape == result.landmarks.shape
 
 
 def test_sparse_jacobian_equals_dense_and_normal_equations():

@@ -8,6 +8,7 @@ import numpy as np
 from scipy import sparse
 
 from ..body.model import BodyModel, BodyOutput
+from ..rotations import as_rotation_matrices
 from .layout import Layout
 
 
@@ -37,7 +38,13 @@ class LayoutLandmarks:
         self._marker_faces_matrix = sparse.csr_matrix(self.marker_faces.astype(np.float64))
         self.distances = layout.distances
         self.offsets = layout.offsets
+        self.has_offsets = bool(np.any(self.offsets))
+        self.marker_weights = body.weights[self.marker_vertices]  # (M, J): skins the markers' offsets
         self.joint_ids = np.array([body.joint_index(name) for name in layout.joints], dtype=np.int64)
+        # The shaped rest support of the last shape asked for: a take's frames (and a fitter's
+        # iterations) share one shape, so the shape blend is paid once, not per call.
+        self._shape_key: np.ndarray | None = None
+        self._shaped_support_cache: np.ndarray | None = None
 
     @property
     def labels(self) -> list[str]:
@@ -61,12 +68,35 @@ class LayoutLandmarks:
         normal = self.sum_over_marker_faces(self.face_cross(support_vertices))
         return normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
 
+    def shaped_support(self, betas=None) -> np.ndarray:
+        """(1 or B, S, 3) rest-pose support vertices for ``betas`` (cached for a single shape)."""
+        key = None if betas is None else np.asarray(betas, dtype=np.float64)
+        if key is not None and key.ndim == 2 and key.shape[0] > 1:  # per-frame shapes: no cache
+            return self.body.shaped_vertices(key, self.support_vertices)
+        flat = None if key is None else key.reshape(-1)
+        cached = self._shaped_support_cache
+        if cached is not None and ((flat is None and self._shape_key is None) or (
+                flat is not None and self._shape_key is not None and np.array_equal(flat, self._shape_key))):
+            return cached
+        value = self.body.shaped_vertices(key, self.support_vertices)
+        self._shape_key = None if flat is None else flat.copy()
+        self._shaped_support_cache = value
+        return value
+
     def compute(self, betas=None, pose=None, trans=None) -> LandmarkResult:
-        out = self.body.forward(betas, pose, trans, vertex_ids=self.support_vertices)
+        body = self.body
+        rot_local = None if pose is None else as_rotation_matrices(pose, body.num_joints)
+        out = body.forward(betas, rot_local, trans)  # the kinematic chain; the support is skinned below
+        batch = out.joints.shape[0]
+        rest = np.broadcast_to(self.shaped_support(betas), (batch,) + (len(self.support_vertices), 3))
+        out.vertices = body.skin_points(out.skinning, rest, self.support_vertices, rot_local)
+        out.vertex_ids = self.support_vertices
         normals = self.marker_normals(out.vertices)
         markers = out.vertices[:, self.marker_in_support] + self.distances[None, :, None] * normals
-        if np.any(self.offsets):
-            blended_rot = np.einsum("mj,bjrc->bmrc", self.body.weights[self.marker_vertices], out.skinning[..., :3])
+        if self.has_offsets:
+            num_joints = body.num_joints
+            rot = out.skinning[..., :3].reshape(batch, num_joints, 9)
+            blended_rot = np.matmul(self.marker_weights, rot).reshape(batch, -1, 3, 3)
             markers = markers + np.einsum("bmrc,mc->bmr", blended_rot, self.offsets)
         joints = out.joints[:, self.joint_ids]
         return LandmarkResult(np.concatenate([markers, joints], axis=1), markers, joints, normals, out)
