@@ -274,7 +274,7 @@ def timing(frames: int = 1200, fps: float = 120.0, seed: int = 0, repeats: int =
         init_trans = np.concatenate([fit.trans[:1], fit.trans[:-1]])
         started, cpu = time.perf_counter(), time.process_time()
         fit_poses(marks, noisy, betas, init_rot, init_trans,
-                  options=PoseFitOptions(iterations=options.warm_stage1 + options.warm_stage2))
+                  options=PoseFitOptions(iterations=options.warm_stage1 + options.warm_stage2, jacobian="dense"))
         base_wall = (time.perf_counter() - started) / frames * 1e3
         base_cpu = (time.process_time() - cpu) / frames * 1e3
         joints_err = np.linalg.norm(body.forward(fit.betas, fit.rot_local, fit.trans).joints

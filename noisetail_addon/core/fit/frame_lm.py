@@ -14,6 +14,7 @@ import numpy as np
 from ..layouts.landmarks import LayoutLandmarks
 from ..rotations import matrix_to_axis_angle
 from .jacobians import LandmarkJacobian, update_local_rotations
+from .sparse_jacobian import SparseLandmarkJacobian
 
 
 @dataclass
@@ -29,6 +30,9 @@ class PoseFitOptions:
     # its damping passes max_damping (no step helps any more).
     relative_tolerance: float = 1e-6
     max_damping: float = 1e8
+    # "sparse" (sparse_jacobian, the same numbers ~16x faster) or "dense" (jacobians.LandmarkJacobian:
+    # the plain-LM baseline that training/fit_compare.py --timing measures the fitter against).
+    jacobian: str = "sparse"
 
 
 @dataclass
@@ -89,7 +93,9 @@ def fit_poses(landmarks: LayoutLandmarks, targets: np.ndarray, betas=None, rot_l
     visible = np.isfinite(targets).all(-1)
     w = visible.astype(np.float64) if weights is None else np.where(visible, weights, 0.0)
     filled = np.where(visible[..., None], targets, 0.0)
-    jac_fn = LandmarkJacobian(landmarks)
+    if options.jacobian not in ("sparse", "dense"):
+        raise ValueError(f"PoseFitOptions.jacobian must be 'sparse' or 'dense', got {options.jacobian!r}")
+    jac_fn = SparseLandmarkJacobian(landmarks) if options.jacobian == "sparse" else LandmarkJacobian(landmarks)
     prior = options.pose_prior_weight
 
     per_frame_betas = betas is not None and np.ndim(betas) == 2 and np.shape(betas)[0] == batch

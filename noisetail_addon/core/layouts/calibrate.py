@@ -18,6 +18,7 @@ import numpy as np
 
 from ..body.model import BodyModel, vertex_normals
 from ..fit.frame_lm import PoseFitOptions, fit_poses
+from ..fit.sparse_jacobian import ShapeJacobian
 from ..io.take import MarkerTake
 from .landmarks import LayoutLandmarks
 from .layout import Layout, LayoutMarker
@@ -154,20 +155,16 @@ class _Calibrator:
         return fit.residuals
 
     def fit_shape(self):
-        """Gauss-Newton on the shared shape with poses fixed (finite-difference Jacobian in beta)."""
-        lm, step = self.landmarks(), 1e-3
+        """Gauss-Newton on the shared shape with poses fixed (the exact shape Jacobian)."""
+        lm = self.landmarks()
+        shape_jacobian = ShapeJacobian(lm)
         visible = self.weights > 0
         target = np.where(visible[..., None], self.observed, 0.0)
         reg = self.options.shape_weight * np.sqrt(len(self.observed))
         for _ in range(self.options.shape_iterations):
-            base = lm(self.betas, self.rot, self.trans)
-            residual = ((base - target) * self.weights[..., None]).reshape(-1)
-            columns = []
-            for s in range(self.body.num_betas):
-                moved = self.betas.copy()
-                moved[s] += step
-                columns.append((((lm(moved, self.rot, self.trans) - base) / step) * self.weights[..., None]).reshape(-1))
-            jac = np.stack(columns, axis=1)
+            result = lm.compute(self.betas, self.rot, self.trans)
+            residual = ((result.landmarks - target) * self.weights[..., None]).reshape(-1)
+            jac = (shape_jacobian(result, self.betas) * self.weights[..., None, None]).reshape(-1, self.body.num_betas)
             hessian = jac.T @ jac + reg ** 2 * np.eye(self.body.num_betas)
             gradient = jac.T @ residual + reg ** 2 * self.betas
             self.betas = self.betas - np.linalg.solve(hessian, gradient)
