@@ -18,7 +18,7 @@ import numpy as np
 
 from ..body.model import BodyModel, vertex_normals
 from ..fit.frame_lm import PoseFitOptions, fit_poses
-from ..fit.sparse_jacobian import ShapeJacobian
+from ..fit.fast_landmarks import FastLandmarks
 from ..io.take import MarkerTake
 from .landmarks import LayoutLandmarks
 from .layout import Layout, LayoutMarker
@@ -141,13 +141,19 @@ class _Calibrator:
         self.rot = self.trans = None
         self.weights = np.isfinite(observed).all(-1).astype(np.float64)
         self.progress = progress
+        self._landmarks: FastLandmarks | None = None
 
     def log(self, text: str):
         if self.progress:
             print(text, file=sys.stderr, flush=True)
 
-    def landmarks(self) -> LayoutLandmarks:
-        return LayoutLandmarks(self.body, self.layout)
+    def landmarks(self) -> FastLandmarks:
+        """The current layout's landmarks with their Jacobians, built once per layout (a placement
+        round makes a new layout): the shaped-support cache and the Jacobians' precomputation then
+        serve every pose and shape pass of the round."""
+        if self._landmarks is None or self._landmarks.layout is not self.layout:
+            self._landmarks = FastLandmarks(LayoutLandmarks(self.body, self.layout))
+        return self._landmarks
 
     def fit_poses(self):
         fit = fit_poses(self.landmarks(), self.observed, self.betas, self.rot, self.trans, self.weights, self.options.pose)
@@ -157,7 +163,7 @@ class _Calibrator:
     def fit_shape(self):
         """Gauss-Newton on the shared shape with poses fixed (the exact shape Jacobian)."""
         lm = self.landmarks()
-        shape_jacobian = ShapeJacobian(lm)
+        shape_jacobian = lm.shape_jacobian
         visible = self.weights > 0
         target = np.where(visible[..., None], self.observed, 0.0)
         reg = self.options.shape_weight * np.sqrt(len(self.observed))
