@@ -198,11 +198,15 @@ class VAEPosePrior:
 
     def encoder_jacobian(self, theta: np.ndarray) -> np.ndarray:
         """dz/dtheta (B, D, 63) of the encoder mean w.r.t. the 63 body axis-angles."""
+        return self._encoder_mean_and_jacobian(theta)[1]
+
+    def _encoder_mean_and_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The encoder mean z (B, D) and dz/dtheta (B, D, 63) from one forward pass."""
         theta = np.asarray(theta, np.float64)
         batch, joints = len(theta), len(self.joints)
         angles = theta.reshape(batch, joints, 3)
         rot = axis_angle_to_matrix(angles)
-        _, slopes = self._encode_features(rotation_features(rot, self.input_repr).reshape(batch, -1))
+        z, slopes = self._encode_features(rotation_features(rot, self.input_repr).reshape(batch, -1))
         # Reverse mode through the MLP: G = W_mean diag(s_n) W_n ... diag(s_1) W_1.
         grad = np.broadcast_to(self.encoder_mean[0], (batch,) + self.encoder_mean[0].shape)
         for (weight, _), slope in zip(reversed(self.encoder_layers), reversed(slopes)):
@@ -211,7 +215,7 @@ class VAEPosePrior:
         d_rot = skew(np.swapaxes(left_jacobian(angles), -1, -2)) @ rot[:, :, None]
         d_features = rotation_features(d_rot, self.input_repr)
         grad = grad.reshape(batch, self.latent_dim, joints, -1)
-        return np.einsum("bzjf,bjif->bzji", grad, d_features).reshape(batch, self.latent_dim, 3 * joints)
+        return z, np.einsum("bzjf,bjif->bzji", grad, d_features).reshape(batch, self.latent_dim, 3 * joints)
 
     def decoder_jacobian(self, z: np.ndarray) -> np.ndarray:
         """dtheta/dz (B, 63, D) of ``decode``: MLP, Gram-Schmidt, then the log map (d theta = J_l^-1 omega)."""
@@ -232,10 +236,9 @@ class VAEPosePrior:
     def prior_residual_jacobian(self, theta: np.ndarray) -> np.ndarray:
         """d residual / d theta: the encoder Jacobian (B, D, 63), with the reconstruction rows
         c (I - dG/dz dz/dtheta) below it when ``reconstruction_weight`` > 0 (B, D + 63, 63)."""
-        jac = self.encoder_jacobian(theta)
+        z, jac = self._encoder_mean_and_jacobian(theta)
         if self.reconstruction_weight <= 0:
             return jac
-        z = self.encode_mean(theta)
         through = np.matmul(self.decoder_jacobian(z), jac)  # (B, 63, 63)
         rows = self.reconstruction_weight * (np.eye(self.dim)[None] - through)
         return np.concatenate([jac, rows], axis=1)
