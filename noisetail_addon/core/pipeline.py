@@ -42,6 +42,9 @@ RESULT_FORMAT = "noisetail-solve-1"
 DEFAULT_LAYOUTS = ("cmu41", "cmu41_anatomical")  # the first shipped one is the default
 INFERENCE_BATCH = 256
 SOLVED_STATUSES = ("ok", "poor_fit")
+# The tracking solve's arrays in a saved result, with their stored dtypes.
+LABELING_ARRAYS = {"point_labels": np.int16, "marker_points": np.float32, "marker_filled": np.bool_,
+                   "label_confidence": np.float32, "frame_track": str}
 
 
 class SolveError(ValueError):
@@ -121,6 +124,12 @@ class SolveResult:
     joint_names: list[str] = field(default_factory=list)
     source_path: str = ""
     confidences: np.ndarray | None = None  # (F, L) model confidence, when a model was used
+    # The tracking solve's labeling (None for a solve that did not label the raw points):
+    point_labels: np.ndarray | None = None  # (F, N) int: layout marker index of each input point, -1 unassigned
+    marker_points: np.ndarray | None = None  # (F, M, 3) labeled trajectories: observed where assigned, else the body
+    marker_filled: np.ndarray | None = None  # (F, M) bool: marker_points comes from the solved body (gap-filled)
+    label_confidence: np.ndarray | None = None  # (F, M) in [0, 1]: the assignment's confidence, NaN unassigned
+    frame_track: np.ndarray | None = None  # (F,) str: how the frame was labeled (see core.track.TRACK_STATES)
 
     @property
     def solved(self) -> np.ndarray:
@@ -151,6 +160,10 @@ class SolveResult:
         }
         if self.confidences is not None:
             arrays["confidences"] = self.confidences.astype(np.float32)
+        for name in LABELING_ARRAYS:
+            value = getattr(self, name)
+            if value is not None:
+                arrays[name] = value.astype(LABELING_ARRAYS[name])
         np.savez_compressed(path, **arrays)
 
     @classmethod
@@ -168,7 +181,9 @@ class SolveResult:
                        status=data["status"].astype(str), report=json.loads(text("report") or "{}"),
                        body_name=text("body_name"), body_path=text("body_path"), layout_name=text("layout_name"),
                        joint_names=[str(s) for s in data["joint_names"]], source_path=text("source_path"),
-                       confidences=data["confidences"].astype(np.float64) if "confidences" in data.files else None)
+                       confidences=data["confidences"].astype(np.float64) if "confidences" in data.files else None,
+                       **{name: (data[name].astype(np.float64) if kind == np.float32 else data[name].astype(kind))
+                          for name, kind in LABELING_ARRAYS.items() if name in data.files})
 
 
 # ---------------------------------------------------------------------------- inputs
