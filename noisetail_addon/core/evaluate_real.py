@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .io.take import MarkerTake
-from .layouts.calibrate import match_markers
+from .layouts.matching import marker_columns, match_markers
 
 PCK_MM = (10, 20, 30, 50, 70)
 
@@ -79,16 +79,63 @@ def corrupt_frames(points: np.ndarray, corruption: Corruption, rng: np.random.Ge
     return out, occluded, ghosts
 
 
-def unlabeled_take(take: MarkerTake, points: np.ndarray, ghosts, rng: np.random.Generator) -> MarkerTake:
-    """Labels stripped, ghosts appended, each frame's points shuffled (NaN padding last)."""
+GHOST = -1  # true label of a point that is no marker of the layout (ghost)
+PADDING = -2  # a NaN slot of the padded cloud
+
+
+def unlabeled_take(take: MarkerTake, points: np.ndarray, ghosts, rng: np.random.Generator):
+    """Labels stripped, ghosts appended, each frame's points shuffled (NaN padding last).
+    Returns (take, truth (F, W) int: each point's layout marker index, GHOST or PADDING)."""
     width = points.shape[1] + max([len(g) for g in ghosts] + [0])
     out = np.full((points.shape[0], width, 3), np.nan)
+    truth = np.full((points.shape[0], width), PADDING, dtype=np.int64)
     for f in range(points.shape[0]):
-        real = points[f][np.isfinite(points[f]).all(-1)]
-        cloud = np.concatenate([real, ghosts[f]]) if len(ghosts[f]) else real
-        out[f, :len(cloud)] = cloud[rng.permutation(len(cloud))]
+        present = np.flatnonzero(np.isfinite(points[f]).all(-1))
+        cloud = np.concatenate([points[f, present], ghosts[f]]) if len(ghosts[f]) else points[f, present]
+        labels = np.concatenate([present, np.full(len(ghosts[f]), GHOST)])
+        order = rng.permutation(len(cloud))
+        out[f, :len(cloud)] = cloud[order]
+        truth[f, :len(cloud)] = labels[order]
     return MarkerTake(points=out, fps=take.fps, valid=take.valid.copy(), labels=None, source_path=take.source_path,
-                      first_frame=take.first_frame)
+                      first_frame=take.first_frame), truth
+
+
+def labeling_metrics(predicted: np.ndarray, truth: np.ndarray, frames: np.ndarray | None = None) -> dict:
+    """SOMA-style labeling scores over every observed point (ghosts are the negatives).
+
+    predicted / truth: (F, N) marker index per point, -1 = unassigned / ghost (PADDING slots
+    are skipped). accuracy: share of points whose label is right (a ghost left unassigned is
+    right); precision: share of assigned points with the right marker; recall: share of real
+    marker points assigned their own marker; F1 their harmonic mean."""
+    real = truth != PADDING
+    if frames is not None:
+        real &= frames[:, None]
+    p, t = predicted[real], truth[real]
+    if p.size == 0:
+        return {"points": 0}
+    correct = p == t
+    assigned = p >= 0
+    is_marker = t >= 0
+    tp = int((correct & assigned).sum())
+    precision = tp / max(int(assigned.sum()), 1)
+    recall = tp / max(int(is_marker.sum()), 1)
+    f1 = 2 * precision * recall / max(precision + recall, 1e-12)
+    return {"points": int(p.size), "accuracy": float(correct.mean()), "precision": float(precision),
+            "recall": float(recall), "f1": float(f1), "ghosts": int((~is_marker).sum()),
+            "ghosts_assigned": int((~is_marker & assigned).sum()),
+            "wrong_marker": int((is_marker & assigned & ~correct).sum())}
+
+
+def frame_error_shares(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, thresholds_mm=(30, 50, 100)) -> dict:
+    """Share of frames whose RMSE over the scored markers is above each threshold (percent)."""
+    err = np.where(mask, np.linalg.norm(np.nan_to_num(pred - truth), axis=-1) * 1e3, np.nan)
+    counted = mask.any(1)
+    with np.errstate(invalid="ignore"):
+        rmse = np.sqrt(np.nanmean(np.where(mask, err, np.nan) ** 2, axis=1))
+    out = {"frames": int(counted.sum())}
+    for t in thresholds_mm:
+        out[f"frames_over_{t}mm_pct"] = float((rmse[counted] > t).mean() * 100) if counted.any() else None
+    return out
 
 
 def marker_metrics(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, labels) -> dict:
@@ -127,7 +174,7 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
     layout = _resolve_layout(layout, body, model)
     truth = match_markers(layout, take)  # (F, M, 3)
     rng = np.random.default_rng(seed)
-    matched = np.array([any(label.upper() == m.label.upper() for label in take.labels) for m in layout.markers])
+    matched = np.array(marker_columns(layout, take.labels)) >= 0
     points = truth.copy()
     occluded = np.zeros(truth.shape[:2], dtype=bool)
     ghosts = [np.zeros((0, 3))] * take.num_frames
@@ -140,7 +187,7 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
                                  source_path=take.source_path, first_frame=take.first_frame)
         result = solve_take(solve_input, None, body, layout, None, options, progress=progress)
     else:
-        solve_input = unlabeled_take(take, points, ghosts, rng)
+        solve_input, point_truth = unlabeled_take(take, points, ghosts, rng)
         result = solve_take(solve_input, model, body, layout, None, options, progress=progress)
     solved = result.solved[:, None]
     pred = result.fitted_landmarks[:, :layout.num_markers]
@@ -157,7 +204,21 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
     }
     if occluded.any():
         report["hidden_by_corruption"] = marker_metrics(pred, truth, recorded & occluded & solved, labels)
+    report["frame_errors"] = frame_error_shares(pred, truth, recorded & solved)
+    if not labeled and result.point_labels is not None:
+        report["labeling"] = labeling_metrics(result.point_labels, point_truth)
+        if result.frame_track is not None:
+            states, counts = np.unique(result.frame_track, return_counts=True)
+            report["labeling"]["frames_by_track"] = {str(s_): int(c) for s_, c in zip(states, counts)}
+    report["stage_timings_s"] = {k: float(v) for k, v in result.report.get("timings_s", {}).items()}
+    report["stage_frames_per_s"] = {k[:-2]: float(take.num_frames / v) for k, v in report["stage_timings_s"].items()
+                                    if k.endswith("_s") and v > 0 and k in _STAGE_KEYS}
     return report
+
+
+# The stages of a solve whose frames/s the report gives (timings_s keys).
+_STAGE_KEYS = ("track_network_s", "track_seed_s", "track_track_s", "track_repair_s", "calibrate_s", "relabel_s",
+               "landmarks_s", "final_fit_s")
 
 
 def format_summary(report: dict) -> str:
@@ -168,6 +229,13 @@ def format_summary(report: dict) -> str:
         lines.append(f"labeled-marker error over {a['samples']} recorded samples: RMSE {a['rmse_mm']:.1f} mm, "
                      f"median {a['median_mm']:.1f} mm, PCK10 {a['pck10mm']:.1f}%, PCK30 {a['pck30mm']:.1f}%, "
                      f"PCK70 {a['pck70mm']:.1f}%")
+    lab = report.get("labeling")
+    if lab and lab.get("points"):
+        lines.append(f"labeling over {lab['points']} points ({lab['ghosts']} ghosts): accuracy {lab['accuracy']:.2%}, "
+                     f"F1 {lab['f1']:.2%} (precision {lab['precision']:.2%}, recall {lab['recall']:.2%})")
+    fe = report.get("frame_errors")
+    if fe and fe.get("frames"):
+        lines.append(f"frames worse than 50 mm RMSE: {fe['frames_over_50mm_pct']:.1f}%")
     h = report.get("hidden_by_corruption")
     if h and h.get("samples"):
         lines.append(f"markers hidden by the corruption ({h['samples']}): RMSE {h['rmse_mm']:.1f} mm, "

@@ -75,6 +75,14 @@ class SolveOptions:
     betas: list | None = None  # a known shape (skips the shape stage)
     inference_batch: int = INFERENCE_BATCH
     interruptible: bool = False  # Ctrl-C returns the partial result instead of raising
+    # The tracking solve (raw clouds with a model): label the points by tracking the body, then
+    # fit the recorded points; off = the network's landmarks fitted frame by frame.
+    track: bool = True
+    # Subject calibration after the first labeling: the MoSh-style placement step on the
+    # confidently labeled frames, then the solve again with that layout.
+    calibrate: bool = True
+    calibration_frames: int = 120  # at most this many labeled frames (spread over the take)
+    calibration_rounds: int = 3
 
     def fit_options(self) -> FitOptions:
         return FitOptions(method=self.method, use=self.use, solver=self.solver, sigma_init=self.sigma_init,
@@ -130,6 +138,7 @@ class SolveResult:
     marker_filled: np.ndarray | None = None  # (F, M) bool: marker_points comes from the solved body (gap-filled)
     label_confidence: np.ndarray | None = None  # (F, M) in [0, 1]: the assignment's confidence, NaN unassigned
     frame_track: np.ndarray | None = None  # (F,) str: how the frame was labeled (see core.track.TRACK_STATES)
+    calibrated_layout: Layout | None = None  # the subject's placement, when the solve calibrated one (not saved)
 
     @property
     def solved(self) -> np.ndarray:
@@ -232,7 +241,7 @@ def parse_frames(text: str) -> slice:
 
 def labeled_targets(take: MarkerTake, layout: Layout) -> np.ndarray:
     """(F, L, 3): the take's markers in layout order by label (NaN where absent); joints NaN."""
-    from .layouts.calibrate import match_markers
+    from .layouts.matching import match_markers
 
     markers = match_markers(layout, take)
     joints = np.full((take.num_frames, len(layout.joints), 3), np.nan)
@@ -293,23 +302,38 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
     timings = {}
     t0 = time.perf_counter()
     seed = confidences = None
+    tracked = calibration = None
+    fitter = _make_fitter(body, layout, opts)
     if model is None:
         if take.labels is None:
             raise SolveError(f"{take.source_path or 'take'}: no landmark model given and the take is unlabeled; "
                              "a landmark model is needed for raw clouds (pass one, e.g. the shipped default_model_path())")
         targets = labeled_targets(take, layout)
+    elif opts.track:
+        mode = "tracked"
+        tracked, layout, fitter, calibration = _tracking_stage(take, model, body, layout, fitter, opts, timings,
+                                                               progress, cancel)
+        labeled = tracked.labeled_points(points)
+        targets = np.concatenate([labeled, np.full((take.num_frames, len(layout.joints), 3), np.nan)], axis=1)
+        if calibration is not None:
+            mode = "tracked+calibrated"
     else:
         targets, seed, confidences = model_landmarks(model, points, valid, opts.inference_batch, layout,
                                                      progress=progress, cancel=cancel)
-    timings["landmarks_s"] = time.perf_counter() - t0
+    # The network's own time (the tracking stage runs it on seeds and re-acquired frames only).
+    timings["landmarks_s"] = timings.get("track_network_s", time.perf_counter() - t0)
 
-    landmarks = LayoutLandmarks(body, layout)
-    fast = FastLandmarks(landmarks)
-    fitter = BodyFitter(fast, load_pose_prior(opts.prior), opts.fit_options())
+    take_options = opts.take_options()
+    if calibration is not None:
+        take_options.betas = calibration.betas
+    elif tracked is not None and opts.betas is None:
+        take_options.betas = tracked.betas
+    t_fit = time.perf_counter()
     fit = fit_take(fitter, targets, confidences=None if seed is not None else confidences, valid=valid,
-                   options=opts.take_options(), progress=progress, cancel=cancel,
+                   options=take_options, progress=progress if tracked is None else None, cancel=cancel,
                    interruptible=opts.interruptible, sigma_seed=seed)
     timings.update(fit.timings)
+    timings["final_fit_s"] = time.perf_counter() - t_fit
 
     solved = fit.solved
     poses = np.zeros((take.num_frames, body.num_joints, 3))
@@ -318,7 +342,7 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
     _hold_fill(poses, trans, solved)
     fitted = np.full_like(targets, np.nan)
     if solved.any():
-        fitted = fast(fit.betas, poses, trans)
+        fitted = fitter.fl(fit.betas, poses, trans)
     status = fit.status.copy()
     if fit.interrupted or (cancel is not None and cancel.is_set()):
         status[(status == STATUS_CANCELLED)] = STATUS_CANCELLED
@@ -329,10 +353,155 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
         residuals=fit.residuals, status=status, body_name=body.name, body_path=body.source_path,
         layout_name=layout.name, joint_names=list(body.joint_names), source_path=take.source_path,
         confidences=confidences)
+    if tracked is not None:
+        _attach_labeling(result, points, tracked.point_of_marker, tracked.confidence, tracked.state, layout)
+    elif model is None:
+        _attach_recorded_labeling(result, take, layout)
     result.report = build_report(result, fit, mode, opts, timings, time.perf_counter() - started,
                                  interrupted=fit.interrupted, cancelled=cancel is not None and cancel.is_set(),
                                  model_name=_model_name(model))
+    if tracked is not None:
+        result.report["tracking"] = tracking_report(tracked, layout)
+    if calibration is not None:
+        result.report["calibration"] = calibration.report_summary
+    result.calibrated_layout = layout if calibration is not None else None
     return result
+
+
+def _make_fitter(body: BodyModel, layout: Layout, opts: "SolveOptions") -> BodyFitter:
+    return BodyFitter(FastLandmarks(LayoutLandmarks(body, layout)), load_pose_prior(opts.prior), opts.fit_options())
+
+
+@dataclass
+class _Calibration:
+    betas: np.ndarray
+    report_summary: dict
+
+
+def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter: BodyFitter,
+                    opts: "SolveOptions", timings: dict, progress, cancel):
+    """Label the raw points by tracking (core.track); with ``opts.calibrate``, calibrate the
+    subject's marker placement on the confidently labeled frames and label again with it.
+    Returns (TrackResult, layout, fitter, calibration or None)."""
+    from .track import TrackOptions, Tracker, track_take
+
+    points = np.asarray(take.points, dtype=np.float64)
+    visible_count = np.isfinite(points).all(-1).sum(1)
+    usable = np.asarray(take.valid, dtype=bool) & (visible_count >= TrackOptions().min_points)
+
+    def network(idx):
+        targets, sigma, _ = model_landmarks(model, points[idx], np.ones(len(idx), bool), opts.inference_batch, layout)
+        return targets, sigma
+
+    tracker = Tracker(fitter, TrackOptions())
+    t0 = time.perf_counter()
+    tracked = track_take(points, usable, take.fps, tracker, network, betas=opts.betas, progress=progress, cancel=cancel)
+    timings.update({f"track_{k}": v for k, v in tracked.timings.items()})
+    timings["track_total_s"] = time.perf_counter() - t0
+    if not opts.calibrate or (cancel is not None and cancel.is_set()):
+        return tracked, layout, fitter, None
+    t0 = time.perf_counter()
+    calibrated = _calibrate_subject(take, tracked, body, layout, opts)
+    timings["calibrate_s"] = time.perf_counter() - t0
+    if calibrated is None:
+        return tracked, layout, fitter, None
+    new_layout, betas, summary = calibrated
+    new_fitter = _make_fitter(body, new_layout, opts)
+    # Label again with the subject's placement: every frame's prediction is the calibrated body at
+    # the tracked pose, and the markers tracking left unassigned get a second chance.
+    t0 = time.perf_counter()
+    _fill_in_assignments(tracked, points, new_fitter, betas, tracker)
+    timings["relabel_s"] = time.perf_counter() - t0
+    return tracked, new_layout, new_fitter, _Calibration(betas, summary)
+
+
+def _calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout, opts: "SolveOptions"):
+    """The MoSh placement step on the frames tracking labeled confidently; None when too few."""
+    from .layouts.calibrate import CalibrationOptions, calibrate_layout
+
+    labeled = tracked.labeled_points(np.asarray(take.points, dtype=np.float64))
+    confident = tracked.holds & (tracked.score >= 0.9 * max(tracked.typical_count, 1))
+    if confident.sum() < 20:
+        return None
+    options = CalibrationOptions(rounds=opts.calibration_rounds, frame_step=1, max_frames=opts.calibration_frames,
+                                 min_matched_fraction=0.25)
+    labeled_take = MarkerTake(points=labeled, fps=take.fps, valid=confident, labels=layout.marker_labels,
+                              source_path=take.source_path or "take", first_frame=take.first_frame)
+    try:
+        result = calibrate_layout(body, layout, labeled_take, options)
+    except ValueError:
+        return None
+    summary = {"frames": int(len(result.frames)), "seconds": result.seconds,
+               "rmse_before_mm": float(np.sqrt(np.nanmean(result.rmse_before ** 2)) * 1e3),
+               "rmse_after_mm": result.summary()["rmse_mm"], "betas": [float(b) for b in result.betas]}
+    return result.layout, result.betas, summary
+
+
+def _fill_in_assignments(tracked, points: np.ndarray, fitter: BodyFitter, betas: np.ndarray, tracker) -> None:
+    """Assign free points to the markers tracking left unassigned, predicted by ``fitter``'s
+    (calibrated) body at the tracked poses; tracked assignments are kept."""
+    from .track import associate
+
+    num_markers = fitter.fl.num_markers
+    gate = tracker.options.gate_body
+    frames = np.flatnonzero(np.isfinite(tracked.residual))
+    for start in range(0, len(frames), 1024):
+        idx = frames[start:start + 1024]
+        predicted = fitter.fl(betas, tracked.rot[idx], tracked.trans[idx])[:, :num_markers]
+        for k, f in enumerate(idx):
+            assign = tracked.point_of_marker[f]
+            missing = assign < 0
+            if not missing.any():
+                continue
+            free = points[f].copy()
+            free[assign[~missing]] = np.nan
+            pred = np.where(missing[:, None], predicted[k], np.nan)
+            a = associate(pred, free, gate)
+            new = missing & a.assigned
+            assign[new] = a.point_of_marker[new]
+            tracked.confidence[f, new] = a.confidence[new]
+            tracked.distance[f, new] = a.distance[new]
+
+
+def _attach_labeling(result: "SolveResult", points: np.ndarray, point_of_marker: np.ndarray, confidence: np.ndarray,
+                     track_state: np.ndarray, layout: Layout) -> None:
+    """The labeled trajectories (observed where assigned, else the solved body: gap-filled)."""
+    from .track import point_labels
+
+    num_markers = layout.num_markers
+    assigned = point_of_marker >= 0
+    observed = np.take_along_axis(points, np.clip(point_of_marker, 0, None)[..., None], axis=1)
+    body = result.fitted_landmarks[:, :num_markers]
+    solved = result.solved[:, None]
+    result.marker_points = np.where(assigned[..., None], observed, np.where(solved[..., None], body, np.nan))
+    result.marker_filled = ~assigned & solved
+    result.label_confidence = np.where(assigned, confidence, np.nan)
+    result.point_labels = point_labels(point_of_marker, points.shape[1])
+    result.frame_track = np.asarray(track_state).astype(str)
+
+
+def _attach_recorded_labeling(result: "SolveResult", take: MarkerTake, layout: Layout) -> None:
+    """A labeled solve's labeling is the recording's own, gap-filled from the body."""
+    from .layouts.matching import marker_columns
+    from .track import TRACK_LABELS
+
+    columns = np.array(marker_columns(layout, take.labels))
+    points = np.asarray(take.points, dtype=np.float64)
+    present = np.isfinite(points).all(-1)
+    point_of_marker = np.where(columns[None] >= 0, columns[None], -1).repeat(take.num_frames, 0)
+    visible = np.take_along_axis(present, np.clip(point_of_marker, 0, None), axis=1) & (point_of_marker >= 0)
+    point_of_marker = np.where(visible, point_of_marker, -1)
+    _attach_labeling(result, points, point_of_marker, np.where(visible, 1.0, np.nan),
+                     np.full(take.num_frames, TRACK_LABELS), layout)
+
+
+def tracking_report(tracked, layout: Layout) -> dict:
+    states, counts = np.unique(tracked.state, return_counts=True)
+    used = np.isfinite(tracked.residual)
+    return {"frames_by_track": {str(s): int(c) for s, c in zip(states, counts)},
+            "frames_holding": int(tracked.holds.sum()), "typical_assigned_markers": int(tracked.typical_count),
+            "layout_markers": int(layout.num_markers), "network_frames": int(tracked.network_frames),
+            "assigned_markers_median": float(np.median(tracked.count[used])) if used.any() else None}
 
 
 def _model_name(model) -> str | None:

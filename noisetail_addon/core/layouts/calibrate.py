@@ -22,6 +22,7 @@ from ..fit.fast_landmarks import FastLandmarks
 from ..io.take import MarkerTake
 from .landmarks import LayoutLandmarks
 from .layout import Layout, LayoutMarker
+from .matching import match_markers
 
 PLACEMENT_MODES = ("vertex", "standoff", "offset")
 # A marker moves only if its new placement lowers its mean squared error by this fraction.
@@ -95,24 +96,6 @@ class CalibrationResult:
                 "rmse_before_all_mm": float(np.sqrt(np.nanmean(self.rmse_before ** 2)) * 1e3),
                 "markers": {label: {"rmse_before_mm": float(b * 1e3), "rmse_after_mm": float(a * 1e3)}
                             for label, b, a in zip(self.labels, self.rmse_before, self.rmse_after)}}
-
-
-def match_markers(layout: Layout, take: MarkerTake, min_matched_fraction: float = 0.5) -> np.ndarray:
-    """(F, M) take points in layout-marker order (NaN where the take lacks the label)."""
-    if take.labels is None:
-        raise ValueError(f"{take.source_path}: calibration needs a labeled take; this one has no labels")
-    columns = {label.upper(): i for i, label in enumerate(take.labels)}
-    index = [columns.get(m.label.upper(), -1) for m in layout.markers]
-    matched = sum(i >= 0 for i in index)
-    if matched < min_matched_fraction * layout.num_markers:
-        missing = [m.label for m, i in zip(layout.markers, index) if i < 0]
-        raise ValueError(f"{take.source_path}: only {matched} of layout '{layout.name}''s {layout.num_markers} "
-                         f"labels are in the take; missing: {', '.join(missing)}")
-    out = np.full((take.num_frames, layout.num_markers, 3), np.nan)
-    for m, i in enumerate(index):
-        if i >= 0:
-            out[:, m] = take.points[:, i]
-    return out
 
 
 def _select_frames(observed: np.ndarray, valid: np.ndarray, options: CalibrationOptions) -> np.ndarray:

@@ -1,0 +1,442 @@
+"""Tracking: label a take's raw points by following the solved body through time.
+
+Each frame's prediction of where every marker is comes from the frame solved before it, not
+from the landmark network: a marker seen in the previous frame is predicted by its own
+trajectory (position + the body's motion at that marker), an occluded one by the body (its
+marker site, plus the offset it last showed from that site). Observed points are assigned to the
+predictions (``associate``), the body is fitted to the assigned points where they were recorded
+(the noise-aware fit, warm-started from the previous frame), and the step repeats. The network
+seeds each lane and re-acquires where tracking loses hold.
+
+Offline (``track_take``): the take is cut into lanes solved side by side (vectorised fits). Each
+lane's seed is the best of a few candidate frames near its start (network -> cold fit ->
+associate -> refit to the assigned points; best = most markers assigned); from the seed the
+lane is tracked forward to its end and backward to its start. Then every run of frames that did
+not hold (the network's bad frames: a take's opening T-pose, say) is tracked again from the
+nearest frame that held on each side -- backward from the frame after the run, forward from the
+frame before it -- and each frame keeps the pass that labeled it best.
+
+Causal (``CausalTracker``): the same step, forward only, frame by frame, for live input.
+
+A frame *holds* when it assigned at least ``hold_fraction`` of the take's typical count of
+assigned markers (the median over the seeds: a take whose marker set lacks some of the layout's
+markers is not held to them) and its assigned markers' median fit residual is below
+``hold_residual``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .associate import associate
+
+TRACK_SEED = "seed"
+TRACK_FORWARD = "forward"
+TRACK_BACKWARD = "backward"
+TRACK_REACQUIRED = "reacquired"  # the network re-acquired the frame after tracking lost hold
+TRACK_LOST = "lost"  # solved, but neither tracking nor the network held the frame
+TRACK_UNUSABLE = "unusable"  # invalid frame or too few points
+TRACK_LABELS = "recorded_labels"  # the recording's own labels (a labeled solve)
+TRACK_STATES = (TRACK_SEED, TRACK_FORWARD, TRACK_BACKWARD, TRACK_REACQUIRED, TRACK_LOST, TRACK_UNUSABLE,
+                TRACK_LABELS)
+
+
+@dataclass
+class TrackOptions:
+    # Gates (metres). A marker assigned in the previous frame is predicted from its own trajectory
+    # (one frame of motion error at >= 60 Hz is a few mm); one predicted by the body carries the
+    # body's error on a subject it was not calibrated for (tens of mm), so it gets a wider gate,
+    # widened further to ``gate_sigmas`` times the marker's fitted sigma.
+    gate_tracked: float = 0.035
+    gate_body: float = 0.07
+    gate_body_max: float = 0.12
+    gate_sigmas: float = 3.0
+    # Seeding: one seed per lane, the best of ``seed_candidates`` frames spread over the lane's
+    # first ``seed_window_s`` seconds.
+    seed_spacing_s: float = 2.5  # one lane (one seed) per this many seconds of take
+    max_lanes: int = 512
+    seed_candidates: int = 6
+    seed_window_s: float = 1.5
+    seed_rounds: int = 3  # associate -> refit rounds at a seed
+    hold_fraction: float = 0.8
+    hold_residual: float = 0.03
+    # A frame's score is its number of assigned markers the fitted body explains within this
+    # radius: a mislabeled point is far from the body fitted to the others (its sigma grows, the
+    # body stays), so between two passes the one with fewer wrong labels scores higher.
+    explained_radius: float = 0.03
+    # Fit iterations per tracked frame (warm-started from the previous frame) and at a seed.
+    track_stage1: int = 1
+    track_stage2: int = 1
+    seed_stage1: int = 40
+    seed_stage2: int = 15
+    refit_stage1: int = 4
+    refit_stage2: int = 4
+    min_points: int = 8  # a frame with fewer observed points is not tracked
+    chunk: int = 256  # frames per fit call (bounds the Jacobians' memory)
+
+
+@dataclass
+class TrackResult:
+    point_of_marker: np.ndarray  # (F, M) point index per marker, -1 unassigned
+    confidence: np.ndarray  # (F, M)
+    distance: np.ndarray  # (F, M) metres to the prediction
+    rot: np.ndarray  # (F, J, 3, 3) the tracking fit's pose (a good warm start)
+    trans: np.ndarray  # (F, 3)
+    sigma: np.ndarray  # (F, L)
+    residual: np.ndarray  # (F,) median residual of the assigned markers (m)
+    holds: np.ndarray  # (F,) bool
+    score: np.ndarray  # (F,) assigned markers the body explains (see TrackOptions.explained_radius)
+    state: np.ndarray  # (F,) str, one of TRACK_STATES
+    betas: np.ndarray
+    typical_count: int
+    network_frames: int  # frames the network was run on
+    timings: dict
+
+    @property
+    def count(self) -> np.ndarray:
+        return (self.point_of_marker >= 0).sum(1)
+
+    def labeled_points(self, points: np.ndarray) -> np.ndarray:
+        """(F, M, 3): each marker's assigned observed point, NaN where unassigned."""
+        idx = np.clip(self.point_of_marker, 0, None)
+        out = np.take_along_axis(points, idx[..., None], axis=1)
+        return np.where((self.point_of_marker >= 0)[..., None], out, np.nan)
+
+
+_FIELDS = ("assign", "conf", "dist", "rot", "trans", "sigma", "body", "residual", "marker_residual", "done", "state")
+
+
+class _Frames:
+    """The per-frame arrays one pass writes."""
+
+    def __init__(self, num_frames, num_markers, num_landmarks, num_joints, state=TRACK_UNUSABLE):
+        self.assign = np.full((num_frames, num_markers), -1, dtype=np.int64)
+        self.conf = np.full((num_frames, num_markers), np.nan)
+        self.dist = np.full((num_frames, num_markers), np.nan)
+        self.rot = np.broadcast_to(np.eye(3), (num_frames, num_joints, 3, 3)).copy()
+        self.trans = np.zeros((num_frames, 3))
+        self.sigma = np.full((num_frames, num_landmarks), np.nan)
+        self.body = np.full((num_frames, num_markers, 3), np.nan)  # the fitted body's markers
+        self.residual = np.full(num_frames, np.inf)
+        self.marker_residual = np.full((num_frames, num_markers), np.nan)
+        self.done = np.zeros(num_frames, dtype=bool)
+        self.state = np.full(num_frames, state, dtype=object)
+
+    def count(self, idx=slice(None)):
+        return (self.assign[idx] >= 0).sum(-1)
+
+    def score(self, radius: float, idx=slice(None)):
+        """Assigned markers the fitted body explains within ``radius``."""
+        return ((self.assign[idx] >= 0) & (np.nan_to_num(self.marker_residual[idx], nan=np.inf) < radius)).sum(-1)
+
+    def copy_rows(self, other: "_Frames", rows):
+        for name in _FIELDS:
+            getattr(self, name)[rows] = getattr(other, name)[rows]
+
+
+def _median_assigned_residual(residuals: np.ndarray, assigned: np.ndarray) -> np.ndarray:
+    values = np.where(assigned, residuals, np.nan)
+    out = np.full(len(values), np.inf)
+    has = assigned.any(1)
+    out[has] = np.nanmedian(values[has], axis=1)
+    return out
+
+
+class Tracker:
+    """The per-frame machinery shared by the offline and causal trackers."""
+
+    def __init__(self, fitter, options: TrackOptions | None = None):
+        self.fitter = fitter
+        self.options = options or TrackOptions()
+        self.num_markers = fitter.fl.num_markers
+        self.num_landmarks = fitter.fl.num_landmarks
+        o, fo = self.options, fitter.options
+        self.track_fit = replace(fo, stage1_iterations=o.track_stage1, stage2_iterations=o.track_stage2)
+        self.seed_fit = replace(fo, stage1_iterations=o.seed_stage1, stage2_iterations=o.seed_stage2)
+        self.refit = replace(fo, stage1_iterations=o.refit_stage1, stage2_iterations=o.refit_stage2)
+
+    # ------------------------------------------------------------------ pieces
+    def targets_from(self, points: np.ndarray, assign: np.ndarray) -> np.ndarray:
+        """(B, L, 3): assigned observed points at their markers; joints and the rest NaN."""
+        batch = len(assign)
+        out = np.full((batch, self.num_landmarks, 3), np.nan)
+        rows, markers = np.nonzero(assign >= 0)
+        out[rows, markers] = points[rows, assign[rows, markers]]
+        return out
+
+    def body_markers(self, betas, rot, trans) -> np.ndarray:
+        return self.fitter.fl(betas, rot, trans)[:, :self.num_markers]
+
+    def body_gate(self, sigma: np.ndarray | None) -> np.ndarray:
+        o = self.options
+        if sigma is None:
+            return np.full(self.num_markers, o.gate_body)
+        s = np.nan_to_num(sigma[:self.num_markers], nan=0.0)
+        return np.clip(o.gate_sigmas * s, o.gate_body, o.gate_body_max)
+
+    def associate_batch(self, predicted, gates, points, frames: _Frames, idx):
+        for k, f in enumerate(idx):
+            a = associate(predicted[k], points[k], gates[k])
+            frames.assign[f], frames.conf[f], frames.dist[f] = a.point_of_marker, a.confidence, a.distance
+
+    def fit_assigned(self, points, frames: _Frames, idx, betas, init, options, sigma_seed=None):
+        """Fit the body to each frame's assigned points (chunked); store pose, sigma, body markers."""
+        chunk = self.options.chunk
+        for start in range(0, len(idx), chunk):
+            sl = slice(start, start + chunk)
+            rows = idx[sl]
+            targets = self.targets_from(points[sl], frames.assign[rows])
+            fit = self.fitter.fit(targets, betas=betas, init=None if init is None else (init[0][sl], init[1][sl]),
+                                  options=options, sigma_seed=None if sigma_seed is None else sigma_seed[sl])
+            frames.rot[rows], frames.trans[rows], frames.sigma[rows] = fit.rot_local, fit.trans, fit.sigma
+            frames.body[rows] = self.body_markers(betas, fit.rot_local, fit.trans)
+            assigned = frames.assign[rows] >= 0
+            marker_residual = fit.residuals[:, :self.num_markers]
+            frames.marker_residual[rows] = np.where(assigned, marker_residual, np.nan)
+            frames.residual[rows] = _median_assigned_residual(marker_residual, assigned)
+            frames.done[rows] = True
+
+    def predict(self, observed_prev, observed_prev2, body_prev, body_prev2, offset):
+        """Predicted markers (B, M, 3) and gates (B, M) for the next frame of B tracks.
+
+        observed_prev / observed_prev2: the assigned observed markers one and two frames back
+        (B, M, 3), NaN unassigned; body_prev / body_prev2: the fitted body's markers then (prev2
+        NaN at a track's first step); offset: each marker's last seen observed-minus-body offset.
+        A marker seen in both frames moves with its own velocity (constant-velocity model); one
+        seen only in the last frame with the body's motion at its site; an unseen one sits at its
+        body site plus its last offset."""
+        o = self.options
+        body_motion = np.nan_to_num(body_prev - body_prev2)
+        own_motion = observed_prev - observed_prev2
+        has_own = np.isfinite(own_motion).all(-1)
+        motion = np.where(has_own[..., None], np.nan_to_num(own_motion), body_motion)
+        seen = np.isfinite(observed_prev).all(-1)
+        predicted = np.where(seen[..., None], observed_prev, body_prev + np.nan_to_num(offset)) + motion
+        gates = np.where(seen, o.gate_tracked, o.gate_body)
+        return predicted, gates
+
+    def score(self, frames: _Frames, idx=slice(None)) -> np.ndarray:
+        return frames.score(self.options.explained_radius, idx)
+
+    def holds(self, frames: _Frames, idx, typical: int) -> np.ndarray:
+        o = self.options
+        return (self.score(frames, idx) >= o.hold_fraction * typical) & (frames.residual[idx] <= o.hold_residual)
+
+    def seed_frames(self, points, network_targets, network_sigma, betas, frames: _Frames, idx):
+        """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds."""
+        chunk = self.options.chunk
+        gates = np.full((len(idx), self.num_markers), self.options.gate_body)
+        for start in range(0, len(idx), chunk):
+            sl = slice(start, start + chunk)
+            rows = idx[sl]
+            fit = self.fitter.fit(network_targets[sl], betas=betas, options=self.seed_fit,
+                                  sigma_seed=None if network_sigma is None else network_sigma[sl])
+            frames.rot[rows], frames.trans[rows], frames.sigma[rows] = fit.rot_local, fit.trans, fit.sigma
+            frames.body[rows] = self.body_markers(betas, fit.rot_local, fit.trans)
+            gates[sl] = [self.body_gate(s) for s in fit.sigma]
+        for _ in range(self.options.seed_rounds):
+            self.associate_batch(frames.body[idx], gates, points, frames, idx)
+            self.fit_assigned(points, frames, idx, betas, (frames.rot[idx], frames.trans[idx]), self.refit)
+            gates = np.stack([self.body_gate(s) for s in frames.sigma[idx]])
+
+
+def _lane_bounds(usable: np.ndarray, fps: float, options: TrackOptions) -> list[tuple[int, int]]:
+    frames = np.flatnonzero(usable)
+    if len(frames) == 0:
+        return []
+    spacing = max(1, int(round(options.seed_spacing_s * fps)))
+    count = int(np.clip(len(frames) // spacing, 1, options.max_lanes))
+    parts = [p for p in np.array_split(frames, count) if len(p)]
+    return [(int(p[0]), int(p[-1]) + 1) for p in parts]
+
+
+def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Tracker, network, betas=None,
+               progress=None, cancel=None, shape_frames: int = 40) -> TrackResult:
+    """Label every usable frame of ``points`` (F, N, 3). ``network(frame_indices) -> (targets
+    (B, L, 3), sigma (B, L) or None)`` runs the landmark model on those frames; ``betas``: a known
+    shape, else one is fitted to the seed candidates' network landmarks."""
+    import time
+
+    o = tracker.options
+    fitter = tracker.fitter
+    num_frames = len(points)
+    timings = {"network_s": 0.0, "seed_s": 0.0, "track_s": 0.0, "repair_s": 0.0}
+    frames = _Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
+    network_frames = 0
+
+    def run_network(idx):
+        nonlocal network_frames
+        t0 = time.perf_counter()
+        targets, sigma = network(idx)
+        network_frames += len(idx)
+        timings["network_s"] += time.perf_counter() - t0
+        return targets, sigma
+
+    lanes = _lane_bounds(usable, fps, o)
+    if not lanes:
+        return _result(frames, np.zeros(fitter.body.num_betas) if betas is None else betas, 0, 0, timings,
+                       o.explained_radius)
+
+    # ------------------------------------------------------------ seeds
+    started = time.perf_counter()
+    window = max(1, int(round(o.seed_window_s * fps)))
+    candidates = []
+    for a, b in lanes:
+        span = np.flatnonzero(usable[a:min(b, a + window)]) + a
+        pick = span[np.linspace(0, len(span) - 1, min(o.seed_candidates, len(span))).round().astype(int)]
+        candidates.append(np.unique(pick))
+    cand = np.concatenate(candidates)
+    net_targets, net_sigma = run_network(cand)
+    if betas is None:
+        count = min(shape_frames, len(cand))
+        counts = np.isfinite(net_targets).all(-1).sum(1)
+        pick = np.array_split(np.arange(len(cand)), count)
+        shape_rows = np.array([p[np.argmax(counts[p])] for p in pick if len(p)])
+        betas, _ = fitter.fit_shared_shape(net_targets[shape_rows], rounds=4, options=tracker.seed_fit,
+                                           sigma_seed=None if net_sigma is None else net_sigma[shape_rows])
+    betas = np.asarray(betas, dtype=np.float64)
+    tracker.seed_frames(points[cand], net_targets, net_sigma, betas, frames, cand)
+    seeds = []
+    for c in candidates:
+        score = tracker.score(frames, c) - np.clip(frames.residual[c], 0, 1)  # score first, residual breaks ties
+        seeds.append(int(c[np.argmax(score)]))
+    seeds = np.array(seeds)
+    typical = max(1, int(np.median(tracker.score(frames, seeds))))
+    kept = _Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
+    kept.copy_rows(frames, seeds)
+    kept.state[seeds] = TRACK_SEED
+    frames = kept
+    timings["seed_s"] = time.perf_counter() - started - timings["network_s"]
+
+    # ------------------------------------------------------------ every gap between seeds, both ways
+    started = time.perf_counter()
+    tracks = []
+    bounds = [-1] + seeds.tolist() + [num_frames]
+    for k in range(len(bounds) - 1):
+        left, right = bounds[k], bounds[k + 1]
+        span = np.arange(left + 1, right)
+        span = span[usable[span]]
+        if left >= 0:
+            tracks.append((left, span, TRACK_FORWARD))
+        if right < num_frames:
+            tracks.append((right, span[::-1], TRACK_BACKWARD))
+    _run_tracks(tracker, points, frames, tracks, betas, typical, run_network, progress, cancel,
+                total=2 * int(usable.sum()), keep_better=True)
+    timings["track_s"] = time.perf_counter() - started
+
+    # ------------------------------------------------------------ repair the runs that did not hold
+    started = time.perf_counter()
+    holds = np.zeros(num_frames, dtype=bool)
+    done = np.flatnonzero(frames.done)
+    holds[done] = tracker.holds(frames, done, typical)
+    repair_tracks = []
+    bad = frames.done & ~holds
+    for run_start, run_stop in _runs(bad):
+        after = run_stop if run_stop < num_frames and holds[run_stop] else None
+        before = run_start - 1 if run_start > 0 and holds[run_start - 1] else None
+        span = np.arange(run_start, run_stop)
+        span = span[usable[span]]
+        if after is not None:
+            repair_tracks.append((after, span[::-1], TRACK_BACKWARD))
+        if before is not None:
+            repair_tracks.append((before, span, TRACK_FORWARD))
+    if repair_tracks and not (cancel is not None and cancel.is_set()):
+        _run_tracks(tracker, points, frames, repair_tracks, betas, typical, run_network, None, cancel, total=0,
+                    keep_better=True)
+        done = np.flatnonzero(frames.done)
+        holds[done] = tracker.holds(frames, done, typical)
+    timings["repair_s"] = time.perf_counter() - started
+    frames.state[frames.done & ~holds & (frames.state != TRACK_SEED)] = TRACK_LOST
+    return _result(frames, betas, typical, network_frames, timings, o.explained_radius, holds)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of True."""
+    padded = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
+def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typical, run_network, progress, cancel,
+                total: int, keep_better: bool = False):
+    """Step every track one frame at a time, all tracks together. A track: (start frame, the
+    frames it visits in order, state name). ``keep_better``: a frame already labeled keeps its
+    old result unless the new one assigns more markers (a repair pass)."""
+    num_markers = tracker.num_markers
+    nan3 = np.full((len(tracks), num_markers, 3), np.nan)
+    prev = np.array([t[0] for t in tracks], dtype=np.int64)
+    prev2 = np.full(len(tracks), -1, dtype=np.int64)
+    offset = np.full((len(tracks), num_markers, 3), np.nan)
+    for k, p in enumerate(prev):
+        offset[k] = _observed(points[p], frames.assign[p]) - frames.body[p]
+    steps = max((len(t[1]) for t in tracks), default=0)
+    done_count = int(frames.done.sum())
+    for step in range(steps):
+        active = np.array([k for k, t in enumerate(tracks) if step < len(t[1])], dtype=np.int64)
+        idx = np.array([tracks[k][1][step] for k in active], dtype=np.int64)
+        p, p2 = prev[active], prev2[active]
+        observed_prev = np.stack([_observed(points[f], frames.assign[f]) for f in p])
+        has2 = (p2 >= 0)[:, None, None]
+        observed_prev2 = np.where(has2, np.stack([_observed(points[max(f, 0)], frames.assign[max(f, 0)]) for f in p2]),
+                                  nan3[:len(active)])
+        body_prev2 = np.where(has2, frames.body[np.maximum(p2, 0)], nan3[:len(active)])
+        predicted, gates = tracker.predict(observed_prev, observed_prev2, frames.body[p], body_prev2, offset[active])
+        sigma_gates = np.stack([tracker.body_gate(s) for s in frames.sigma[p]])
+        gates = np.where(gates > tracker.options.gate_tracked, np.maximum(gates, sigma_gates), gates)
+        name = np.array([tracks[k][2] for k in active], dtype=object)
+        scratch = _Frames(len(idx), num_markers, tracker.num_landmarks, frames.rot.shape[1])
+        scratch.state = name.copy()
+        local = np.arange(len(idx))
+        tracker.associate_batch(predicted, gates, points[idx], scratch, local)
+        tracker.fit_assigned(points[idx], scratch, local, betas, (frames.rot[p], frames.trans[p]), tracker.track_fit)
+        holds = tracker.holds(scratch, local, typical)
+        lost = np.flatnonzero(~holds)
+        if len(lost):  # re-acquire: the network on these frames, then seed-style association
+            targets, sigma = run_network(idx[lost])
+            retry = _Frames(len(lost), num_markers, tracker.num_landmarks, frames.rot.shape[1])
+            retry.state[:] = TRACK_REACQUIRED
+            tracker.seed_frames(points[idx[lost]], targets, sigma, betas, retry, np.arange(len(lost)))
+            better = tracker.score(retry) > tracker.score(scratch, lost)
+            if better.any():
+                scratch.copy_rows(_subset_into(retry, len(idx), lost), lost[better])
+        write = np.ones(len(idx), dtype=bool)
+        if keep_better:
+            old, new = tracker.score(frames, idx), tracker.score(scratch)
+            write = ~frames.done[idx] | (new > old) | ((new == old) & (scratch.residual < frames.residual[idx]))
+        rows = local[write]
+        for name_ in _FIELDS:
+            getattr(frames, name_)[idx[rows]] = getattr(scratch, name_)[rows]
+        # advance: offsets of markers seen now
+        obs_now = np.stack([_observed(points[f], frames.assign[f]) for f in idx])
+        seen = np.isfinite(obs_now).all(-1)
+        offset[active] = np.where(seen[..., None], obs_now - frames.body[idx], offset[active])
+        prev2[active], prev[active] = p, idx
+        if progress is not None and total:
+            done_count += len(idx)
+            progress(min(done_count, total), total)
+        if cancel is not None and cancel.is_set():
+            break
+
+
+def _subset_into(part: _Frames, size: int, rows) -> _Frames:
+    """``part``'s rows placed at ``rows`` of a frames object of ``size`` rows."""
+    out = _Frames(size, part.assign.shape[1], part.sigma.shape[1], part.rot.shape[1])
+    for name in _FIELDS:
+        getattr(out, name)[rows] = getattr(part, name)
+    return out
+
+
+def _observed(frame_points: np.ndarray, assign: np.ndarray) -> np.ndarray:
+    out = np.full((len(assign), 3), np.nan)
+    has = assign >= 0
+    out[has] = frame_points[assign[has]]
+    return out
+
+
+def _result(frames: _Frames, betas, typical, network_frames, timings, radius: float, holds=None) -> TrackResult:
+    holds = np.zeros(len(frames.done), dtype=bool) if holds is None else holds
+    return TrackResult(frames.assign, frames.conf, frames.dist, frames.rot, frames.trans, frames.sigma,
+                       frames.residual, holds, frames.score(radius), frames.state.astype(str), np.asarray(betas, dtype=np.float64),
+                       int(typical), int(network_frames), timings)
