@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 import pytest
-import torch
+
+torch = pytest.importorskip("torch", reason="the training extra is not installed (torch): pip install -e '.[training]'")
 
 from test_metrics import bench_dir, tiny_corpus  # noqa: F401  (module fixtures: a two-clip corpus, a val benchset)
 from noisetail_addon.core.body import load_body

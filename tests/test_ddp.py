@@ -5,7 +5,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import torch
+import pytest
+
+torch = pytest.importorskip("torch", reason="the training extra is not installed (torch): pip install -e '.[training]'")
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -3,10 +3,11 @@
 import json
 
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
-import torch
+
+torch = pytest.importorskip("torch", reason="the training extra is not installed (torch): pip install -e '.[training]'")
+onnx = pytest.importorskip("onnx", reason="the training extra is not installed (onnx): pip install -e '.[training]'")
 
 from noisetail_addon.core import render
 from noisetail_addon.core.body import load_body

@@ -52,9 +52,17 @@ def test_shape_mismatch_raises():
         landmark_metrics(np.zeros((2, 3, 3)), np.zeros((2, 4, 3)), 1)
 
 
+def _need_training_extra(*modules):
+    """Skip (with the reason) when the training extra is absent: the corpus and benchset fixtures and the
+    evaluate CLI need torch (and onnx)."""
+    for name in modules:
+        pytest.importorskip(name, reason=f"the training extra is not installed ({name}): pip install -e '.[training]'")
+
+
 @pytest.fixture(scope="module")
 def tiny_corpus(tmp_path_factory):
     """Two clips of random poses in the prepared-corpus format, with a train/val split."""
+    _need_training_extra("torch")  # training.synth (its package imports torch)
     from training.synth.motion import RandomPoseSource
 
     root = tmp_path_factory.mktemp("corpus")
@@ -69,6 +77,7 @@ def tiny_corpus(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def bench_dir(tiny_corpus, tmp_path_factory):
+    _need_training_extra("torch")
     from training.data.benchset import build_benchset
 
     out = tmp_path_factory.mktemp("bench")
@@ -77,6 +86,7 @@ def bench_dir(tiny_corpus, tmp_path_factory):
 
 
 def test_evaluate_cli_on_a_benchset(bench_dir, tmp_path, capsys):
+    _need_training_extra("torch", "onnx")
     from test_export import randomized_net
     from noisetail_addon.core.body import load_body
     from training.evaluate import main

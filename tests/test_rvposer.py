@@ -1,26 +1,32 @@
 """RVPoser (training/prior/rvposer.py), its sample metrics and the run-time VAE prior
 (core/fit/vae_prior.py) in the fitter: architecture rules, training and exact resume, export
-parity, analytic Jacobians, the fitter with the VAE prior."""
+parity, analytic Jacobians, the fitter with the VAE prior. (The shipped VAE prior's loading, which
+needs no torch, is tested in test_fit_prior.py.)"""
 
 import numpy as np
 import pytest
-import torch
-from torch import nn
+
+torch = pytest.importorskip("torch", reason="the training extra is not installed (torch): pip install -e '.[training]'")
+from torch import nn  # noqa: E402
 
 from noisetail_addon.core.body import load_body
 from noisetail_addon.core.fit.noise_aware import BodyFitter, FitOptions, _Problem, _State
-from noisetail_addon.core.fit.prior import BODY_JOINTS, GaussianPosePrior, load_pose_prior
+from noisetail_addon.core.fit.prior import BODY_JOINTS, load_pose_prior
 from noisetail_addon.core.fit.vae_prior import VAE_PRIOR_FORMAT, VAEPosePrior
 from noisetail_addon.core.layouts import Layout, LayoutLandmarks, LayoutMarker, load_layout
 from noisetail_addon.core.rotations import axis_angle_to_matrix
 from training.prior.metrics import diversity, frechet_distance, pose_features
-from training.prior.rvposer import (RVPoser, RVPoserConfig, TrainConfig, export, joints_from_body_pose,
+from training.prior.rvposer import (RVPoser, RVPoserConfig, TrainConfig, evaluate, export, joints_from_body_pose,
                                     load_rvposer, matrix_to_axis_angle, to_numpy_prior, train_rvposer)
 
 from synthetic_body import NUM_BETAS, random_pose, synthetic_body
 
 torch.set_num_threads(1)
 SMALL = RVPoserConfig(hidden=48, latent_dim=8)
+# Training losses fall to this fraction of the untrained model's, at most. Measured on the 80-step
+# run below (seeds 0..2, one or two threads): 0.12-0.15 for the val and the train set alike; the
+# first validation (step 20) is already at 0.30. So 0.3 has 2x headroom and still needs learning.
+LOSS_FRACTION = 0.3
 
 
 def _pose_set(rng, count, modes=3, spread=0.08):
@@ -83,30 +89,90 @@ def test_torch_log_map_and_forward_kinematics_match_numpy():
     np.testing.assert_allclose(joints_from_body_pose(torch.as_tensor(pose), body).numpy(), expected, atol=1e-9)
 
 
-def test_training_reduces_the_loss_and_resumes_exactly(tmp_path):
+@pytest.fixture
+def deterministic_torch():
+    """One thread and deterministic kernels for this test, restored after: other tests' trainers set their
+    own thread count, and the summation order (so the last bits of every loss) follows the threads."""
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    yield
+    torch.use_deterministic_algorithms(deterministic)
+    torch.set_num_threads(threads)
+
+
+def _training_poses():
     rng = np.random.default_rng(2)
-    train, val = _pose_set(rng, 512), _pose_set(np.random.default_rng(2), 64)
+    return _pose_set(rng, 512), _pose_set(np.random.default_rng(2), 64)
+
+
+def _untrained(cfg: TrainConfig) -> RVPoser:
+    """The model train_rvposer starts from (its initial weights come from torch.manual_seed(cfg.seed))."""
+    torch.manual_seed(cfg.seed)
+    return RVPoser(SMALL)
+
+
+def test_training_reduces_the_loss(tmp_path, deterministic_torch):
+    train, val = _training_poses()
     body = synthetic_body()
     cfg = TrainConfig(steps=80, batch_size=64, lr=3e-3, warmup_steps=5, log_every=10, val_every=20,
                       checkpoint_every=20)
-    summary = train_rvposer(train, val, tmp_path / "a", body, SMALL, cfg, progress=False)
-    vals = [row["val_total"] for row in summary_history(tmp_path / "a") if "val_total" in row]
-    assert summary["steps"] == 80 and vals[-1] < 0.5 * vals[0], vals
+    before = {name: evaluate(_untrained(cfg), torch.as_tensor(poses), body, cfg.loss_weights, cfg.seed)["total"]
+              for name, poses in (("train", train), ("val", val))}
+    summary = train_rvposer(train, val, tmp_path, body, SMALL, cfg, progress=False)
+    assert summary["steps"] == 80
     for name in ("last.pt", "best.pt", "log.csv", "curves.png"):
-        assert (tmp_path / "a" / name).exists()
-    # Stopped half way and resumed: the same weights, bit for bit.
-    short = TrainConfig(**{**cfg.to_dict(), "steps": 12})
-    train_rvposer(train, val, tmp_path / "b", body, SMALL, short, progress=False)
-    train_rvposer(train, val, tmp_path / "c", body, SMALL, short, stop_step=5, progress=False)
-    train_rvposer(train, val, tmp_path / "c", body, SMALL, short, resume=True, progress=False)
-    straight, resumed = load_rvposer(tmp_path / "b" / "last.pt"), load_rvposer(tmp_path / "c" / "last.pt")
-    for (name, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items()):
-        assert torch.equal(a, b), name
-    assert not torch.equal(straight.state_dict()["mean_head.weight"], RVPoser(SMALL).state_dict()["mean_head.weight"])
+        assert (tmp_path / name).exists()
+    # Same measure before and after (eval mode, fixed noise): the loss must fall well below the start.
+    after = {"train": evaluate(load_rvposer(tmp_path / "last.pt"), torch.as_tensor(train), body, cfg.loss_weights,
+                               cfg.seed)["total"],
+             "val": summary["final_val"]["total"]}
+    for name in ("train", "val"):
+        assert after[name] < LOSS_FRACTION * before[name], (name, before[name], after[name])
 
 
-def summary_history(run):
-    return torch.load(run / "last.pt", weights_only=False)["history"]
+def _assert_same(a, b, where="checkpoint"):
+    """Bit-identical nested checkpoint content (tensors, numbers, containers)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for key in a:
+            _assert_same(a[key], b[key], f"{where}[{key!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, (where, a, b)
+
+
+def test_resumed_training_matches_an_uninterrupted_run(tmp_path, deterministic_torch):
+    train, val = _training_poses()
+    body = synthetic_body()
+    # A row per step (log_every 1), so every logged training loss is one step's loss.
+    cfg = TrainConfig(steps=12, batch_size=64, lr=3e-3, warmup_steps=5, log_every=1, val_every=4,
+                      checkpoint_every=20)
+    train_rvposer(train, val, tmp_path / "straight", body, SMALL, cfg, progress=False)
+    train_rvposer(train, val, tmp_path / "resumed", body, SMALL, cfg, stop_step=5, progress=False)
+    stopped = torch.load(tmp_path / "resumed" / "last.pt", weights_only=False)
+    assert stopped["step"] == 5
+    train_rvposer(train, val, tmp_path / "resumed", body, SMALL, cfg, resume=True, progress=False)
+    straight, resumed = (torch.load(tmp_path / run / "last.pt", weights_only=False) for run in ("straight", "resumed"))
+    assert straight["step"] == resumed["step"] == 12
+    # The same weights, batch-norm statistics and optimizer state, bit for bit.
+    _assert_same(straight["state_dict"], resumed["state_dict"], "state_dict")
+    _assert_same(straight["optimizer"], resumed["optimizer"], "optimizer")
+    # The same loss at every step and at every validation. The stop added one validation row (step 5,
+    # no training terms) that the straight run does not have; wall times differ.
+    interruption = [row for row in resumed["history"] if row["step"] == 5 and "train_total" not in row]
+    assert len(interruption) == 1 and "val_total" in interruption[0]
+    rows = [{k: v for k, v in row.items() if k != "elapsed_s"} for row in resumed["history"] if row not in interruption]
+    expected = [{k: v for k, v in row.items() if k != "elapsed_s"} for row in straight["history"]]
+    assert [row["step"] for row in expected] == list(range(1, 13))
+    assert rows == expected
+    # ...and training did move the weights.
+    assert not torch.equal(straight["state_dict"]["mean_head.weight"], _untrained(cfg).state_dict()["mean_head.weight"])
 
 
 @pytest.mark.parametrize("input_repr", ["matrix", "6d"])
@@ -224,30 +290,3 @@ def test_fid_and_diversity_sanity():
     assert features.shape == (40, 32)
     np.testing.assert_allclose(pose_features(poses, load_body()), features)  # fixed projection
     assert frechet_distance(features, pose_features(poses + 0.3, load_body())) > 1e-3
-
-
-def test_gaussian_prior_ignores_the_pose_argument():
-    prior = GaussianPosePrior(np.zeros((2, 63)), np.stack([np.eye(63) * 0.2, np.eye(63) * 0.1]), [0.6, 0.4])
-    theta = np.random.default_rng(8).normal(0, 0.3, (4, 63))
-    component = prior.select(theta)
-    z = prior.residual(theta, component)
-    np.testing.assert_array_equal(prior.gradient_direction(z, component, theta), prior.gradient_direction(z, component))
-    np.testing.assert_array_equal(prior.precision_blocks(component, theta), prior.precision_blocks(component))
-
-
-def test_shipped_vae_prior_loads_with_its_notice():
-    from noisetail_addon.core.fit.vae_prior import DEFAULT_VAE_PRIOR_FILE
-
-    if not DEFAULT_VAE_PRIOR_FILE.exists():
-        pytest.skip("no shipped VAE prior")
-    prior = load_pose_prior(DEFAULT_VAE_PRIOR_FILE)
-    assert isinstance(prior, VAEPosePrior) and prior.latent_dim == 32 and list(prior.joints) == list(range(1, 22))
-    assert "mocap.cs.cmu.edu" in prior.notice and "EIA-0196217" in prior.notice
-    assert prior.decode(np.zeros((1, 32))).shape == (1, 63)
-
-
-def test_shipped_priors_load_by_name():
-    from noisetail_addon.core.fit.prior import GaussianPosePrior
-
-    assert isinstance(load_pose_prior("rvposer"), VAEPosePrior)
-    assert isinstance(load_pose_prior("pose_gmm"), GaussianPosePrior)

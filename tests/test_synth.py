@@ -8,8 +8,9 @@ import math
 
 import numpy as np
 import pytest
-import torch
 from scipy.spatial import cKDTree
+
+torch = pytest.importorskip("torch", reason="the training extra is not installed (torch): pip install -e '.[training]'")
 
 from noisetail_addon.core import render
 from noisetail_addon.core.body import load_body

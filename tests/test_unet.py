@@ -4,7 +4,8 @@ import math
 
 import numpy as np
 import pytest
-import torch
+
+torch = pytest.importorskip("torch", reason="the training extra is not installed (torch): pip install -e '.[training]'")
 
 from noisetail_addon.core import render
 from training.models import (

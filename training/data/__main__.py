@@ -17,7 +17,7 @@ from functools import partial
 from pathlib import Path
 
 from .corpus import CLIP_ID, CorpusEntry
-from .prepare import DEFAULT_FPS, prepare
+from .prepare import DEFAULT_FPS, ExtraClip, prepare
 from .splits import DEFAULT_SEED
 from . import benchset
 
@@ -87,20 +87,35 @@ def run_prepare(args: argparse.Namespace) -> int:
             from noisetail_addon.core.body import load_body
 
             source_body = load_body(args.source_body)
-        extra += [partial(_amass_clip, p, args.amass, source_body) for p in sorted(args.amass.rglob("*.npz"))]
+        extra += [ExtraClip(str(p), "amass", partial(_amass_clip, p, args.amass, source_body))
+                  for p in sorted(args.amass.rglob("*.npz"))]
     if args.bvh is not None:
         if args.bvh_mapping is None:
             print("prepare: --bvh needs --bvh-mapping (a JSON like training/data/mappings/*.json)", file=sys.stderr)
             return 2
+        if args.bvh_scale != "auto":
+            try:
+                float(args.bvh_scale)
+            except ValueError:
+                print(f"prepare: --bvh-scale must be 'auto' or a number, not '{args.bvh_scale}'", file=sys.stderr)
+                return 2
         from .retarget import Mapping
 
-        mapping = Mapping.load(args.bvh_mapping)
-        extra += [partial(_bvh_clip, p, args.bvh, mapping, args.bvh_scale) for p in sorted(args.bvh.rglob("*.bvh"))]
+        try:
+            mapping = Mapping.load(args.bvh_mapping)
+        except (OSError, ValueError) as exc:  # the mapping is for every clip: no point going on
+            print(f"prepare: cannot use the mapping {args.bvh_mapping}: {exc}", file=sys.stderr)
+            return 2
+        # One clip at a time: a file that does not parse, or whose skeleton lacks a joint the
+        # mapping names, is reported (report.json "failures", report.md) and the others go on.
+        extra += [ExtraClip(str(p), mapping.tag, partial(_bvh_clip, p, args.bvh, mapping, args.bvh_scale))
+                  for p in sorted(args.bvh.rglob("*.bvh"))]
     report = prepare(args.out, corpus_dir=args.corpus, fps=args.fps, limit=args.limit,
                      exclude_inverted=args.inverted == "exclude", seed=args.seed, extra_clips=extra,
                      sheets=not args.no_sheets)
     tot = report["totals"]
-    print(f"{tot['passed']}/{tot['files']} clips passed, {tot['usable_minutes']:.1f} usable minutes; "
+    not_prepared = f", {tot['failed_to_read']} not prepared (unreadable or unmapped)" if tot["failed_to_read"] else ""
+    print(f"{tot['passed']}/{tot['files']} clips passed{not_prepared}, {tot['usable_minutes']:.1f} usable minutes; "
           f"report: {args.out / 'report.md'}")
     return 0
 

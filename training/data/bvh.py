@@ -66,8 +66,20 @@ def _tokens(text: str):
 
 
 def read_bvh(path: str | Path, scale: float | str = "auto") -> SourceMotion:
-    """Parse a BVH file into a SourceMotion (rotations relative to the offsets' zero pose)."""
+    """Parse a BVH file into a SourceMotion (rotations relative to the offsets' zero pose).
+
+    A file that is not valid BVH raises ``BVHError`` (a ``ValueError``) naming the file and what is
+    wrong, whatever the defect (truncated, a stray brace, a non-number, not text)."""
     path = Path(path)
+    try:
+        return _read_bvh(path, scale)
+    except BVHError:
+        raise
+    except (ValueError, IndexError, KeyError) as exc:  # a malformed token the parser did not expect
+        raise BVHError(f"{path}: malformed BVH ({type(exc).__name__}: {exc})") from exc
+
+
+def _read_bvh(path: Path, scale: float | str) -> SourceMotion:
     tokens = list(_tokens(path.read_text()))
     pos = 0
 
@@ -117,6 +129,8 @@ def read_bvh(path: str | Path, scale: float | str = "auto") -> SourceMotion:
     take("Frame")
     take("Time:")
     frame_time = float(take())
+    if frames < 1 or not frame_time > 0:
+        raise BVHError(f"{path}: no motion ({frames} frames, frame time {frame_time})")
     width = sum(len(c) for c in channels)
     values = np.array([float(t) for t in tokens[pos:pos + frames * width]])
     if values.size != frames * width:

@@ -5,7 +5,10 @@ Output folder::
     <clip>__<tag>.npz     one passed clip (layout below); a clip that fails a check is not written
                           (so that a reader globbing the folder never sees it) - the report says why
     splits.json           train / val / test lists of files, by take (``splits.py``)
-    report.json / .md     per-clip measures, pass or the reasons for exclusion, totals per tag
+    report.json / .md     per-clip measures, pass or the reasons for exclusion, totals per tag; the
+                          inputs that could not be prepared at all (unreadable, or a skeleton that
+                          lacks joints its mapping names) under ``failures`` with the reason: each
+                          such clip is reported and the run goes on
     contact_sheet*.png    previews (``contact_sheet.py``)
 
 Prepared clip (``np.load`` without pickles): ``poses`` (F, 24, 3) float32 axis-angle local
@@ -17,9 +20,11 @@ zeros (retargeted onto the mean body), ``fps``, ``source`` (tag), ``clip_id``, `
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -51,6 +56,35 @@ class ClipRecord:
     measures: dict
     retarget_info: dict = field(default_factory=dict)
     view: ClipView | None = None
+
+
+@dataclass
+class ExtraClip:
+    """An input other than the corpus (an AMASS file, a BVH of a user's library): ``make(body, fps)
+    -> (Retargeted, CorpusEntry)``; ``source`` and ``tag`` name it in the report when it fails."""
+
+    source: str
+    tag: str
+    make: Callable
+
+    def __call__(self, body: BodyModel, fps: float):
+        return self.make(body, fps)
+
+
+def failure_reason(exc: Exception) -> str:
+    """One line for the report: the message (a KeyError's without its quotes); the exception type
+    too when it is not one of the expected kinds (a bad file, a mapping that does not fit)."""
+    message = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+    if isinstance(exc, (KeyError, ValueError, OSError)):
+        return message
+    return f"{type(exc).__name__}: {message}"
+
+
+def _note_failure(failures: list[dict], source: str, tag: str, exc: Exception) -> None:
+    """Record one clip that could not be prepared (and say so now: the run goes on)."""
+    reason = failure_reason(exc)
+    failures.append({"file": source, "tag": tag, "error": reason})
+    print(f"prepare: excluded {source}: {reason}", file=sys.stderr, flush=True)
 
 
 def _progress(iterable=None, total=None, desc=""):
@@ -139,7 +173,12 @@ def prepare(out_dir: str | Path, corpus_dir: str | Path | None = None, fps: floa
     """Run the whole preparation; returns the report dict (also written to ``report.json``).
 
     ``extra_clips``: callables ``(body, fps) -> (Retargeted, CorpusEntry)`` for inputs other than
-    the corpus (AMASS files, a user's BVH library); they go through the same checks and splits."""
+    the corpus (AMASS files, a user's BVH library; ``ExtraClip`` names one in the report); they go
+    through the same checks and splits.
+
+    A clip that cannot be read or retargeted (a malformed file, a skeleton without a joint its
+    mapping names, any other error of that one clip) is listed in the report's ``failures`` with the
+    reason, and the run goes on with the next clip."""
     start = time.time()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -154,13 +193,15 @@ def prepare(out_dir: str | Path, corpus_dir: str | Path | None = None, fps: floa
         for entry in _progress(entries, total=len(entries), desc="retarget"):
             try:
                 result, extra = prepare_corpus_clip(entry, corpus_dir, body, fps, rates, mappings)
-            except (KeyError, ValueError, OSError) as exc:
-                failures.append({"file": entry.file, "tag": entry.tag, "error": str(exc)})
-                continue
-            records.append(finish_clip(result, entry, body, out_dir, exclude_inverted, extra))
+                records.append(finish_clip(result, entry, body, out_dir, exclude_inverted, extra))
+            except Exception as exc:  # noqa: BLE001 - one clip's failure must not end the run
+                _note_failure(failures, entry.file, entry.tag, exc)
     for make in extra_clips:
-        result, entry = make(body, fps)
-        records.append(finish_clip(result, entry, body, out_dir, exclude_inverted))
+        try:
+            result, entry = make(body, fps)
+            records.append(finish_clip(result, entry, body, out_dir, exclude_inverted))
+        except Exception as exc:  # noqa: BLE001 - one clip's failure must not end the run
+            _note_failure(failures, str(getattr(make, "source", make)), str(getattr(make, "tag", "?")), exc)
 
     passed = [r for r in records if r.passed]
     groups = take_groups([r.entry for r in passed])
@@ -234,7 +275,7 @@ def report_markdown(report: dict) -> str:
     lines = ["# Prepared corpus report", ""]
     tot = report["totals"]
     lines += [f"{tot['files']} clips: {tot['passed']} passed, {tot['excluded']} excluded, "
-              f"{tot['failed_to_read']} unreadable; {tot['usable_minutes']:.1f} usable minutes at "
+              f"{tot['failed_to_read']} not prepared; {tot['usable_minutes']:.1f} usable minutes at "
               f"{report['settings']['fps']:g} fps. Run time {report['run_seconds'] / 60:.1f} min.", ""]
     lines += ["| tag | files | passed | excluded | usable min | excluded min | joints at rest |",
               "|---|---|---|---|---|---|---|"]
@@ -248,7 +289,8 @@ def report_markdown(report: dict) -> str:
         lines += [f"| {c['source_file']} | {'; '.join(c['reasons'])} |" for c in excluded]
         lines.append("")
     if report["failures"]:
-        lines += ["## Unreadable", ""] + [f"- {f['file']}: {f['error']}" for f in report["failures"]] + [""]
+        lines += ["## Not prepared (unreadable, or the mapping does not fit the skeleton)", ""]
+        lines += [f"- {f['file']} ({f['tag']}): {f['error']}" for f in report["failures"]] + [""]
     inverted = [c for c in report["clips"] if c.get("inverted_frames")]
     if inverted:
         lines += ["## Inverted frames (kept unless --inverted exclude)", "",

@@ -1,7 +1,7 @@
 """Sample metrics of a pose prior (the paper's supplement): FID and DIV of generated poses.
 
 Feature space (the supplement does not fix one; NoiseTail's choice): the 24 joint positions of a
-pose on the mean-shape body, root at identity and zero translation (``rvposer.joints_from_body_pose``),
+pose on the mean-shape body, root at identity and zero translation (``kinematics.joints_from_body_pose``),
 made root-relative and flattened (72 values, metres), then multiplied by a FIXED random projection
 (``FEATURE_DIM`` = 32 columns, entries N(0, 1 / FEATURE_DIM), drawn from ``PROJECTION_SEED``) so
 that the covariances are well conditioned on a few thousand poses. Random projections keep
@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from scipy import linalg
 
+from training.prior.kinematics import joints_from_body_pose
+
 FEATURE_DIM = 32
 PROJECTION_SEED = 0
 DIVERSITY_PAIRS = 2000
@@ -35,8 +37,6 @@ def projection(dim: int = FEATURE_DIM, seed: int = PROJECTION_SEED, inputs: int 
 
 def pose_features(body_pose: np.ndarray, body, dim: int = FEATURE_DIM, seed: int = PROJECTION_SEED) -> np.ndarray:
     """(N, 21, 3) body axis-angles -> (N, dim) projected root-relative joint positions (m)."""
-    from training.prior.rvposer import joints_from_body_pose
-
     with torch.no_grad():
         joints = joints_from_body_pose(torch.as_tensor(np.asarray(body_pose), dtype=torch.float64), body).numpy()
     joints = joints - joints[:, :1]

@@ -16,7 +16,7 @@ decoder, no activation after the decoder's last layer.
 Loss (``DEFAULT_LOSS_WEIGHTS``): ``kl * Psi(KL) + rec * L_rec + orth * L_orth``, with
 ``Psi(x) = sqrt(1 + x^2) - 1`` (Charbonnier) on the batch-mean KL divergence to N(0, I) (summed
 over latent dims), ``L_rec`` the mean squared joint-position error (m^2) of the 24 joints through
-the body model (mean shape, root at identity: ``joints_from_body_pose``), ``L_orth`` the mean of
+the body model (mean shape, root at identity: ``kinematics.joints_from_body_pose``), ``L_orth`` the mean of
 ``(3 - tr(R^T R_hat)) / 2`` = 1 - cos(angle) between input and reconstructed joint rotations.
 AdamW, cosine learning rate over ``--steps``.
 
@@ -60,11 +60,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from noisetail_addon.core.body import SMPL_JOINT_NAMES, BodyModel, load_body
+from noisetail_addon.core.body import SMPL_JOINT_NAMES, load_body
 from noisetail_addon.core.fit.prior import BODY_JOINTS
 from noisetail_addon.core.fit.vae_prior import DEFAULT_VAE_PRIOR_FILE, VAEPosePrior
 from noisetail_addon.core.rotations import SMALL_ANGLE
-from training.synth.lbs_torch import TorchSkinner, axis_angle_to_matrix, quaternion_to_axis_angle
+from training.prior.kinematics import joints_from_body_pose  # callers import it from here too
+from training.prior.metrics import sample_metrics
+from training.synth.lbs_torch import axis_angle_to_matrix, quaternion_to_axis_angle
 
 CMU_NOTICE = ("Trained on motion from the CMU Graphics Lab Motion Capture Database (mocap.cs.cmu.edu). "
               "The database was created with funding from NSF EIA-0196217.")
@@ -157,35 +159,6 @@ def rotation_features(rot: torch.Tensor, input_repr: str) -> torch.Tensor:
     if input_repr == "matrix":
         return rot.reshape(rot.shape[:-2] + (9,))
     return torch.cat([rot[..., :, 0], rot[..., :, 1]], dim=-1)
-
-
-# ---------------------------------------------------------------------------- body
-def _rest_skeleton(skinner_or_body, dtype, device) -> tuple[torch.Tensor, list[int]]:
-    """(rest joints (J, 3) at the mean shape, parents) of a TorchSkinner or a BodyModel."""
-    if isinstance(skinner_or_body, TorchSkinner):
-        return skinner_or_body.J_template.to(dtype=dtype, device=device), list(skinner_or_body.parents)
-    if isinstance(skinner_or_body, BodyModel):
-        return (torch.as_tensor(np.asarray(skinner_or_body.J_template), dtype=dtype, device=device),
-                [int(p) for p in skinner_or_body.parents])
-    raise TypeError(f"need a TorchSkinner or a BodyModel, got {type(skinner_or_body).__name__}")
-
-
-def joints_from_body_pose(body_pose: torch.Tensor, skinner_or_body) -> torch.Tensor:
-    """(B, 21, 3) axis-angle (or (B, 21, 3, 3) rotations) of the body joints -> (B, J, 3) joint
-    positions by forward kinematics: root at identity, zero translation, mean shape (betas 0), the
-    joints outside ``BODY_JOINTS`` (the hands) at rest. Differentiable, batched."""
-    rest, parents = _rest_skeleton(skinner_or_body, body_pose.dtype, body_pose.device)
-    rot = body_pose if body_pose.shape[-2:] == (3, 3) else axis_angle_to_matrix(body_pose)
-    batch = rot.shape[0]
-    eye = torch.eye(3, dtype=rot.dtype, device=rot.device).expand(batch, 3, 3)
-    local = {int(j): rot[:, k] for k, j in enumerate(BODY_JOINTS)}
-    rot_world = [eye]
-    positions = [rest[0].expand(batch, 3)]
-    for j in range(1, len(parents)):
-        p = parents[j]
-        positions.append(positions[p] + rot_world[p] @ (rest[j] - rest[p]))
-        rot_world.append(rot_world[p] @ local[j] if j in local else rot_world[p])
-    return torch.stack(positions, dim=1)
 
 
 # ---------------------------------------------------------------------------- the model
@@ -516,8 +489,6 @@ def export(checkpoint: str | Path, out: str | Path = DEFAULT_VAE_PRIOR_FILE) -> 
 
 # ---------------------------------------------------------------------------- CLI
 def _cmd_train(args) -> int:
-    from training.prior.metrics import sample_metrics
-
     torch.set_num_threads(args.threads)
     corpus = Path(args.corpus)
     if not corpus.is_dir():

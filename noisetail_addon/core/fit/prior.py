@@ -33,31 +33,17 @@ from pathlib import Path
 
 import numpy as np
 
+# The shared pieces live below both priors (re-exported here: callers import them from this module).
+from .prior_common import ASSET_PRIORS, BODY_JOINTS, PosePriorError, prior_file_format, read_prior_arrays  # noqa: F401
+from .vae_prior import VAE_PRIOR_FORMAT, VAEPosePrior
+
 PRIOR_FORMAT = "noisetail-pose-prior-1"
-ASSET_PRIORS = Path(__file__).resolve().parents[2] / "assets" / "priors"
 DEFAULT_PRIOR_FILE = ASSET_PRIORS / "pose_gmm.npz"
-BODY_JOINTS = np.arange(1, 22)  # SMPL joints 1..21: everything but the root and the two hands
 # Standard deviation (radians) of the fallback isotropic prior: weak, it only keeps joints that no
 # landmark constrains from wandering.
 ISOTROPIC_SIGMA = 0.5
 # Ridge added to fitted covariances (rad^2) so that near-locked joint axes stay invertible.
 COVARIANCE_RIDGE = 1e-4
-
-
-class PosePriorError(ValueError):
-    pass
-
-
-def read_prior_arrays(path: Path, expected_format: str, kind: str) -> dict:
-    """Every array of a prior file, checked to be of ``expected_format`` (errors name the file)."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError) as exc:
-        raise PosePriorError(f"{path}: cannot read pose prior ({exc})") from exc
-    if str(arrays.get("format", "")) != expected_format:
-        raise PosePriorError(f"{path}: not a NoiseTail {kind} (format {arrays.get('format')!s})")
-    return arrays
 
 
 class GaussianPosePrior:
@@ -178,15 +164,6 @@ class GaussianPosePrior:
         return self.decode(rng.standard_normal((count, self.dim)), component)
 
 
-def prior_file_format(path: str | Path) -> str:
-    """The ``format`` string of a prior file ("" when it has none)."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return str(data["format"]) if "format" in data.files else ""
-    except (OSError, ValueError) as exc:
-        raise PosePriorError(f"{path}: cannot read pose prior ({exc})") from exc
-
-
 def load_pose_prior(path: str | Path | None = None):
     """The prior at ``path`` or a shipped one by name ("pose_gmm", "rvposer"; default: the shipped
     ``pose_gmm.npz``, else the isotropic one).
@@ -202,8 +179,6 @@ def load_pose_prior(path: str | Path | None = None):
     shipped = ASSET_PRIORS / f"{path}.npz"
     if not Path(path).suffix and shipped.exists():  # a shipped prior by name: "pose_gmm", "rvposer"
         path = shipped
-    from .vae_prior import VAE_PRIOR_FORMAT, VAEPosePrior  # it imports this module
-
     if prior_file_format(path) == VAE_PRIOR_FORMAT:
         return VAEPosePrior.load(path)
     return GaussianPosePrior.load(path)

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle, skew
-from .prior import ASSET_PRIORS, BODY_JOINTS, PosePriorError, read_prior_arrays
+from .prior_common import ASSET_PRIORS, BODY_JOINTS, PosePriorError, read_prior_arrays
 from .so3 import left_jacobian, left_jacobian_inverse
 
 VAE_PRIOR_FORMAT = "noisetail-vae-prior-1"
