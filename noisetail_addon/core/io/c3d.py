@@ -11,24 +11,69 @@ by header word 9. Each frame holds N points of (x, y, z, residual word) followed
 analog samples of that frame, which we skip. Number formats depend on the processor byte of
 the parameter section: Intel (little-endian IEEE), DEC (little-endian integers, VAX F
 floats) or MIPS (big-endian IEEE). POINT:SCALE < 0 means float32 coordinates; > 0 means
-int16 coordinates to multiply by the scale. A negative residual word marks a missing point.
+int16 coordinates to multiply by the scale.
 
-What we read: points, POINT:LABELS (+LABELS2, ...), POINT:UNITS (default mm), POINT:RATE
-(header rate first), POINT:Y_SCREEN for the up axis (default +Z), the header first frame.
-Data cut off mid-file keeps the complete frames; the rest are counted as truncated.
+How the reader follows the C3D User Guide (c3d.org) where files disagree with themselves:
+
+- Residual word. A point is missing when its fourth word, read as a signed 16-bit integer,
+  is negative. Float files store that integer as a float, so 65535.0 (0xFFFF, how Vicon and
+  Qualisys write gaps at (0, 0, 0)) is -1: missing. A point whose three coordinates are NaN
+  is missing whatever its residual (Vicon writes model outputs it could not compute so).
+- Frame layout. POINT:USED is the number of points per frame; the header's word 2 is a copy
+  that "must always be identical". The analog words per frame are header word 3, which
+  should equal ANALOG:USED x ANALOG:RATE / POINT:RATE. Writers get one or the other wrong
+  (Kyowa Dengyo: POINT:USED 12, header and labels 11; MotionMonitor: header 16 analog
+  words, parameters 112; evart: ANALOG:RATE / POINT:RATE is not an integer, the header's
+  476 is right). The data section's size decides: the layout whose frames fill it exactly
+  (up to one 512-byte block of padding) wins, and a warning names the field that was wrong.
+  When none fills it (a cut file) the candidates are compared on the data itself (the
+  residual words of float files are integers; points move little from frame to frame).
+- Frame count. POINT:LONG_FRAMES, then POINT:FRAMES (read as unsigned when it is int16, or
+  float), TRIAL:ACTUAL_START_FIELD / END_FIELD (two unsigned 16-bit words each: low +
+  65536 x high), then the header's first / last frame; again the count that fills the data
+  section wins, a 16-bit count that wrapped past 65535 is recovered from the data size, and
+  frames the declared count promises but the file does not hold are counted as truncated
+  (``SKIP_TRUNCATED``) with a warning.
+- POINT:SCALE and POINT:RATE are the parameters; the header copies are used when the
+  parameter is absent, and a disagreement is reported. The data start is header word 9
+  (POINT:DATA_START when the header's is impossible).
+- POINT:UNITS: 'mm', 'cm', 'm' or spelled out, also truncated by a short field ('mete').
+  Absent: millimetres (the C3D default). A take whose subject would be absurdly small or
+  large in the declared units (metres labelled millimetres: a subject 1.8 mm tall) is read
+  in the units that make it plausible, with a warning (``units=`` forces the file's units).
+- Up axis. POINT:Y_SCREEN names the axis drawn bottom-to-top on screen (+X, -Y, +Z, ...);
+  for the usual front view that is the vertical, but some writers describe a top view
+  (ART: X_SCREEN +X, Y_SCREEN +Y for Z-up data, so the vertical is X_SCREEN x Y_SCREEN,
+  the axis out of the screen), and Phoenix stores X-up data under Y_SCREEN +Z. The data
+  decide when they clearly disagree with Y_SCREEN: head markers above feet markers (by
+  label), or a floor (nearly all points on one side of 0 along an axis, the lowest near it:
+  labs put the origin on the floor) on an axis that carries the subject's largest per-frame
+  extent while Y_SCREEN's axis has neither. Where the metadata is silent the vertical comes
+  from the same evidence (default +Z), with a warning. Any signed axis is turned to +Z (or
+  +Y) by a proper rotation before the usual conversion to core; ``source_vertical`` records it.
+- Non-marker entries. Model outputs stored as POINT entries (those listed by POINT:ANGLES,
+  FORCES, MOMENTS, POWERS, SCALARS, REACTIONS, MODELED_MARKERS and whatever POINT:TYPE_GROUPS
+  names) are not marker positions: they are left out of the take (``keep_non_markers=True``
+  keeps them) and listed in ``MarkerTake.non_markers``; they never invalidate a frame.
+
+What we read: points, POINT:LABELS (+LABELS2, ...), the settings above, the first frame
+(TRIAL:ACTUAL_START_FIELD, else the header's). The data section is read in chunks straight
+into the take's float64 array: memory stays at about one copy of the points.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import axes
-from .take import SKIP_TRUNCATED, MarkerTake, TakeReadError, assemble_take, choose_setting
+from .take import (SKIP_TRUNCATED, SUBJECT_MARKERS, MarkerTake, TakeReadError, assemble_take, checked_units,
+                   plausible_units, strip_subject_prefix)
 
 BLOCK_BYTES = 512
 HEADER_MAGIC = 0x50  # header byte 2 (also the second byte of the parameter section)
@@ -43,9 +88,10 @@ MIN_ABS_POINT_SCALE = 1e-6
 MAX_ABS_POINT_SCALE = 1e4
 
 DEFAULT_UNITS = "mm"          # C3D convention when POINT:UNITS is absent
-DEFAULT_Y_SCREEN = "+Z"       # most labs (Vicon, Qualisys, CMU) are Z up
+DEFAULT_VERTICAL = "+Z"       # most labs (Vicon, Qualisys, CMU) are Z up
 MAX_LABELS_PER_PARAMETER = 255  # parameter dimensions are single bytes
 MAX_PARAMETER_DATA_BYTES = 32000  # a record's next-offset is int16
+MAX_PARAMETER_BLOCKS = 255    # the parameter section's block count is one byte
 
 # Parameter data type codes.
 TYPE_CHAR, TYPE_BYTE, TYPE_INT16, TYPE_FLOAT = -1, 1, 2, 4
@@ -63,6 +109,29 @@ HEADER_RATE = 20
 RESIDUAL_PRESENT = 0.0
 RESIDUAL_MISSING = -1.0
 FLOAT_FORMAT_SCALE = -1.0  # negative: float data; magnitude scales residuals (ours are 0/-1)
+
+# POINT parameters listing entries that are not marker positions (Vicon Plug-in Gait and
+# others); POINT:TYPE_GROUPS may name more.
+NON_MARKER_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS",
+                     "MODELED_MARKERS", "MODELLED_MARKERS", "VIRTUAL_MARKERS")
+MARKER_GROUPS = ("MARKERS", "LABELS")
+
+# Units spelled out, for truncated POINT:UNITS fields ('mete' in a 4-character field).
+UNIT_WORDS = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm", "centimetres": "cm",
+              "meters": "m", "metres": "m"}
+MIN_TRUNCATED_UNIT = 3
+
+# A data section may end with up to one block of padding after the last frame.
+DATA_PADDING_BYTES = BLOCK_BYTES
+READ_CHUNK_BYTES = 1 << 20         # the data section is read this much at a time
+SAMPLE_FRAMES = 200                # frames sampled for the units / up-axis evidence
+ALIGNMENT_FRAMES = 64              # frames decoded to compare candidate layouts
+
+# Marker names (prefix stripped, upper case) that tell head from feet.
+HEAD_NAMES = ("HEAD", "TOP", "C7", "HEADTOP", "HEAD_TOP")   # the whole name
+HEAD_PARTS = ("HEAD", "FHD", "BHD")                         # contained (LFHD, Human1:HEAD)
+FOOT_PARTS = ("TOE", "HEE", "ANK", "MT1", "MT5", "MT_1", "MT_5", "MTH", "FOOT")
+FOOT_ENDS = ("FOO",)                                        # ART's LFOO / RFOO
 
 
 @dataclass(frozen=True)
@@ -172,7 +241,7 @@ def _read_parameters(data: bytes, start: int, number_format: _NumberFormat, path
             need(body + 2 + num_dims, f"parameter {name} dimensions")
             dims = tuple(data[body + 2:body + 2 + num_dims])
             if type_code not in (TYPE_CHAR, TYPE_BYTE, TYPE_INT16, TYPE_FLOAT):
-                raise TakeReadError(path, f"parameter {name} has unknown data type {type_code}",
+                raise TakeReadError(path, f"parameter {name!r} has unknown data type {type_code}",
                                     field="parameter section")
             data_start = body + 2 + num_dims
             data_end = data_start + abs(type_code) * math.prod(dims)
@@ -181,8 +250,8 @@ def _read_parameters(data: bytes, start: int, number_format: _NumberFormat, path
         if next_offset == 0:
             break
         if next_offset < 0:
-            raise TakeReadError(path, f"record {name} points backwards ({next_offset})",
-                                field="parameter section")
+            raise TakeReadError(path, f"record {name!r} at byte {position} points backwards ({next_offset}): "
+                                "the parameter section is corrupt", field="parameter section")
         position = offset_at + next_offset
         need(position, f"record after {name}")
 
@@ -192,177 +261,794 @@ def _read_parameters(data: bytes, start: int, number_format: _NumberFormat, path
 
 @dataclass
 class _Layout:
-    """What the header and parameters say about the data section."""
+    """What the header, the parameters and the data section's size say about the frames."""
 
     number_format: _NumberFormat
     parameters: dict[str, _Parameter]
     num_points: int
     analog_words: int
-    first_frame: int
-    num_frames: int
+    word_bytes: int              # 2: int16 coordinates x scale; 4: float32
     scale: float
     scale_field: str
-    data_start: int
+    data_start: int              # byte offset of the data section
+    available: int               # bytes from data_start to the end of the file
+    num_frames: int              # frames the file declares (after the data size decided)
+    complete_frames: int         # frames the file holds
+    first_frame: int
     rate: float
     rate_field: str
+    notes: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def point_bytes(self) -> int:
+        return self.num_points * 4 * self.word_bytes
+
+    @property
+    def stride(self) -> int:
+        return self.point_bytes + self.analog_words * self.word_bytes
 
 
-def _read_layout(data: bytes, path) -> _Layout:
-    if len(data) < BLOCK_BYTES:
-        raise TakeReadError(path, f"file is {len(data)} bytes, shorter than the "
-                            f"{BLOCK_BYTES}-byte C3D header", field="header")
-    if data[1] != HEADER_MAGIC:
-        raise TakeReadError(path, f"byte 2 is 0x{data[1]:02x}, expected 0x{HEADER_MAGIC:02x}: "
+class _Declared:
+    """Typed access to the parameters and the header words."""
+
+    def __init__(self, head: bytes, number_format: _NumberFormat, parameters: dict[str, _Parameter]):
+        self.head = head
+        self.format = number_format
+        self.parameters = parameters
+
+    def header_uint(self, offset: int) -> int:
+        return int(self.format.ints(self.head[offset:offset + 2])[0]) & 0xFFFF
+
+    def header_float(self, offset: int) -> float:
+        return float(self.format.floats(self.head[offset:offset + 4])[0])
+
+    def numbers(self, key: str) -> np.ndarray:
+        parameter = self.parameters.get(key)
+        return parameter.numbers(self.format) if parameter is not None else np.zeros(0)
+
+    def number(self, key: str) -> float | None:
+        values = self.numbers(key)
+        return float(values[0]) if values.size else None
+
+    def count(self, key: str) -> int | None:
+        """A non-negative count; int16 parameters are read unsigned (the guide's rule)."""
+        value = self.number(key)
+        if value is None or not math.isfinite(value):
+            return None
+        if self.parameters[key].type_code == TYPE_INT16:
+            return int(value) & 0xFFFF
+        return int(value) if 0 <= value < 2**31 else None
+
+    def long_frame(self, key: str) -> int | None:
+        """TRIAL:ACTUAL_*_FIELD: two unsigned 16-bit words, low first."""
+        values = self.numbers(key)
+        if values.size < 2 or not np.isfinite(values[:2]).all():
+            return None
+        return (int(values[0]) & 0xFFFF) + 65536 * (int(values[1]) & 0xFFFF)
+
+    def string(self, key: str) -> str:
+        parameter = self.parameters.get(key)
+        return next(iter(parameter.strings()), "").strip() if parameter is not None else ""
+
+
+def _read_head(handle, size: int, path) -> tuple[bytes, _NumberFormat, int]:
+    """(header + parameter bytes, number format, parameter start byte) from an open file."""
+    header = handle.read(BLOCK_BYTES)
+    if len(header) < BLOCK_BYTES:
+        raise TakeReadError(path, f"file is {size} bytes, shorter than the {BLOCK_BYTES}-byte C3D header",
+                            field="header")
+    if header[1] != HEADER_MAGIC:
+        raise TakeReadError(path, f"byte 2 is 0x{header[1]:02x}, expected 0x{HEADER_MAGIC:02x}: "
                             "not a C3D file", field="header")
-    parameter_block = data[0]
+    parameter_block = header[0]
     parameter_start = (parameter_block - 1) * BLOCK_BYTES
-    if parameter_block < 2 or parameter_start + 4 > len(data):
+    if parameter_block < 2 or parameter_start + 4 > size:
         raise TakeReadError(path, f"parameter-block pointer {parameter_block} is outside the file "
-                            f"({len(data)} bytes)", field="header byte 1")
-    processor = data[parameter_start + 3]
+                            f"({size} bytes)", field="header byte 1")
+    # Everything the parameter walk can reach: the section is at most 255 blocks.
+    handle.seek(0)
+    head = handle.read(min(size, parameter_start + MAX_PARAMETER_BLOCKS * BLOCK_BYTES))
+    processor = head[parameter_start + 3]
     if processor not in PROCESSOR_NAMES.values():
         raise TakeReadError(path, f"processor byte is {processor}, expected 84 (Intel), 85 (DEC) or "
                             f"86 (MIPS); header byte 1 (parameter block {parameter_block}) may be wrong",
                             field="parameter section")
-    number_format = _NumberFormat.for_processor(processor)
-    parameters = _read_parameters(data, parameter_start, number_format, path)
+    return head, _NumberFormat.for_processor(processor), parameter_start
 
-    def header_uint(offset: int) -> int:
-        return int(number_format.ints(data[offset:offset + 2])[0]) & 0xFFFF
 
-    def header_float(offset: int) -> float:
-        return float(number_format.floats(data[offset:offset + 4])[0])
+def _fits(frames: int, stride: int, available: int) -> bool:
+    """`frames` frames of `stride` bytes fill the data section (up to the block padding)."""
+    return frames > 0 and stride > 0 and 0 <= available - frames * stride <= DATA_PADDING_BYTES
 
-    def parameter_number(key: str) -> float | None:
-        parameter = parameters.get(key)
-        values = parameter.numbers(number_format) if parameter else np.zeros(0)
-        return float(values[0]) if values.size else None
 
-    num_points = header_uint(HEADER_POINT_COUNT)
-    if num_points == 0:
-        raise TakeReadError(path, "the file holds no 3D points", field="header point count")
+def _read_layout(handle, size: int, path) -> _Layout:
+    head, number_format, parameter_start = _read_head(handle, size, path)
+    parameters = _read_parameters(head, parameter_start, number_format, path)
+    declared = _Declared(head, number_format, parameters)
+    notes: list[tuple[str, str]] = []
 
-    first_frame = header_uint(HEADER_FIRST_FRAME)
-    last_frame = header_uint(HEADER_LAST_FRAME)
-    header_frames = last_frame - first_frame + 1 if last_frame >= first_frame else 0
-    # The header's 16-bit last frame overflows on long takes; POINT:FRAMES (unsigned int16 or
-    # float) then carries the real count.
-    parameter_frames = parameter_number("POINT:FRAMES")
-    if parameter_frames is not None and parameters["POINT:FRAMES"].type_code == TYPE_INT16:
-        parameter_frames %= 65536
-    num_frames = max(header_frames, int(parameter_frames or 0))
-    if num_frames <= 0:
-        raise TakeReadError(path, f"zero frames (first {first_frame}, last {last_frame})",
-                            field="header frame range")
+    header_points = declared.header_uint(HEADER_POINT_COUNT)
+    used_points = declared.count("POINT:USED")
+    if not header_points and not used_points:
+        analog = declared.count("ANALOG:USED")
+        analog_rate = declared.number("ANALOG:RATE")
+        what = (f"only analog data ({analog} channels" + (f" at {analog_rate:g} Hz" if analog_rate else "") + ")"
+                if analog else "no analog data either")
+        raise TakeReadError(path, f"the file holds no 3D points, {what}", field="POINT:USED")
 
-    scale, scale_field = parameter_number("POINT:SCALE"), "POINT:SCALE"
+    # Scale: the parameter, else the header's copy.
+    scale, scale_field = declared.number("POINT:SCALE"), "POINT:SCALE"
+    header_scale = declared.header_float(HEADER_SCALE)
     if scale is None:
-        scale, scale_field = header_float(HEADER_SCALE), "header scale"
+        scale, scale_field = header_scale, "header scale (words 7-8)"
+    elif math.isfinite(header_scale) and header_scale != 0 and not math.isclose(header_scale, scale, rel_tol=1e-5):
+        notes.append(("POINT:SCALE", f"{scale:g} disagrees with the header's copy {header_scale:g}; "
+                      "using POINT:SCALE"))
     if not (math.isfinite(scale) and MIN_ABS_POINT_SCALE <= abs(scale) <= MAX_ABS_POINT_SCALE):
         raise TakeReadError(path, f"scale {scale!r} is not a plausible C3D point scale "
                             f"(|scale| in [{MIN_ABS_POINT_SCALE:g}, {MAX_ABS_POINT_SCALE:g}])",
                             field=scale_field)
+    word_bytes = 4 if scale < 0 else 2
 
-    data_block = header_uint(HEADER_DATA_START)
+    # Data start: header word 9 (POINT:DATA_START is its copy, and often wrong: Phoenix writes 0).
+    data_block = declared.header_uint(HEADER_DATA_START)
+    parameter_block = parameter_start // BLOCK_BYTES + 1
     if data_block <= parameter_block:
-        raise TakeReadError(path, f"data-start block {data_block} is not after the parameter block "
-                            f"{parameter_block}", field="header word 9")
+        parameter_data_block = declared.count("POINT:DATA_START")
+        if parameter_data_block and parameter_data_block > parameter_block:
+            notes.append(("header word 9", f"data-start block {data_block} is not after the parameter "
+                          f"block; using POINT:DATA_START {parameter_data_block}"))
+            data_block = parameter_data_block
+        else:
+            raise TakeReadError(path, f"data-start block {data_block} is not after the parameter block "
+                                f"{parameter_block}", field="header word 9")
+    data_start = (data_block - 1) * BLOCK_BYTES
+    available = max(size - data_start, 0)
 
-    rate, rate_field = header_float(HEADER_RATE), "header frame rate"
+    # Rate: POINT:RATE, else the header's copy.
+    rate, rate_field = declared.number("POINT:RATE"), "POINT:RATE"
+    header_rate = declared.header_float(HEADER_RATE)
+    if rate is None or not rate > 0:
+        rate, rate_field = header_rate, "header frame rate (words 11-12)"
+    elif math.isfinite(header_rate) and header_rate > 0 and not math.isclose(header_rate, rate, rel_tol=1e-3):
+        notes.append(("POINT:RATE", f"{rate:g} Hz disagrees with the header's {header_rate:g} Hz; "
+                      "using POINT:RATE"))
     if not (math.isfinite(rate) and rate > 0):
-        rate, rate_field = parameter_number("POINT:RATE") or float("nan"), "POINT:RATE"
+        rate = float("nan")  # assemble_take names the field
 
-    return _Layout(
-        number_format=number_format,
-        parameters=parameters,
-        num_points=num_points,
-        analog_words=header_uint(HEADER_ANALOG_WORDS),
-        first_frame=first_frame,
-        num_frames=num_frames,
-        scale=scale,
-        scale_field=scale_field,
-        data_start=(data_block - 1) * BLOCK_BYTES,
-        rate=rate,
-        rate_field=rate_field,
-    )
+    # Candidate point counts, analog words per frame and frame counts, most trusted first.
+    point_counts = _unique([used_points, header_points])
+    point_counts = [count for count in point_counts if count]
+    num_labels = len(_point_labels(parameters, 0, pad=False) or [])
+    analog_words = _analog_word_candidates(declared, rate)
+    header_first, header_last = declared.header_uint(HEADER_FIRST_FRAME), declared.header_uint(HEADER_LAST_FRAME)
+    trial_first, trial_last = declared.long_frame("TRIAL:ACTUAL_START_FIELD"), declared.long_frame("TRIAL:ACTUAL_END_FIELD")
+    frame_counts = []  # (field, count, stored in 16 bits)
+    if declared.count("POINT:LONG_FRAMES"):
+        frame_counts.append(("POINT:LONG_FRAMES", declared.count("POINT:LONG_FRAMES"), False))
+    if declared.count("POINT:FRAMES"):
+        frame_counts.append(("POINT:FRAMES", declared.count("POINT:FRAMES"),
+                             parameters["POINT:FRAMES"].type_code == TYPE_INT16))
+    if trial_first is not None and trial_last is not None and trial_last >= trial_first:
+        frame_counts.append(("TRIAL:ACTUAL_START_FIELD/END_FIELD", trial_last - trial_first + 1, False))
+    if header_last >= header_first:
+        frame_counts.append(("header first/last frame", header_last - header_first + 1, True))
+    if not frame_counts:
+        raise TakeReadError(path, f"zero frames (first {header_first}, last {header_last})",
+                            field="header frame range")
 
+    # Layouts in order of trust; a layout that fills the data section exactly beats one that
+    # does not, and the data itself breaks ties between distinct strides.
+    layouts = []
+    extra_points = [num_labels] if num_labels and num_labels not in point_counts else []
+    for points in point_counts + extra_points:
+        for analog in analog_words:
+            stride = word_bytes * (4 * points + analog)
+            fitting = None
+            for field_name, count, sixteen_bits in frame_counts:
+                if _fits(count, stride, available):
+                    fitting = (field_name, count)
+                    break
+                held = available // stride
+                # A 16-bit count that wrapped (or was clamped to 65535) past 65535 frames.
+                if sixteen_bits and held > 0xFFFF and _fits(held, stride, available) \
+                        and (held % 65536 == count or count == 0xFFFF):
+                    fitting = (field_name + ", its 16-bit count wrapped past 65535", held)
+                    break
+            layouts.append((points, analog, stride, fitting))
+    primary = layouts[0]
+    fitting_layouts = [layout for layout in layouts if layout[3] is not None]
 
-def _frame_stride(layout: _Layout, available: int) -> tuple[int, int]:
-    """(bytes per frame, bytes of point data per frame).
+    def score(layout) -> float:
+        return _alignment_score(handle, data_start, available, layout[0], layout[2], word_bytes,
+                                number_format, scale)
 
-    CMU and other files declare analog samples in the header that were never written. If the
-    data section is too short for the declared analog data but fits the points alone (up to
-    the 512-byte block padding), the analog data is absent and frames hold points only.
-    """
-    word_bytes = 4 if layout.scale < 0 else 2
-    point_bytes = layout.num_points * 4 * word_bytes
-    full_stride = point_bytes + layout.analog_words * word_bytes
-    points_only = layout.num_frames * point_bytes
-    padded_points_only = -(-points_only // BLOCK_BYTES) * BLOCK_BYTES
-    if full_stride > point_bytes and available < layout.num_frames * full_stride \
-            and points_only <= available <= padded_points_only:
-        return point_bytes, point_bytes
-    return full_stride, point_bytes
-
-
-def read_c3d(path, *, units: str | None = None, up_axis: str | None = None) -> MarkerTake:
-    """Read the 3D points of a C3D file. `units` / `up_axis` override POINT:UNITS / Y_SCREEN."""
-    path = Path(path)
-    data = path.read_bytes()
-    layout = _read_layout(data, path)
-
-    available = max(len(data) - layout.data_start, 0)
-    stride, point_bytes = _frame_stride(layout, available)
-    complete_frames = min(layout.num_frames, available // stride)
-    if complete_frames == 0:
-        raise TakeReadError(path, f"the data section ({available} bytes from byte {layout.data_start}) "
-                            f"holds no complete frame of {stride} bytes", field="data section", frame=0)
-
-    frames = np.frombuffer(data, dtype=np.uint8, count=complete_frames * stride, offset=layout.data_start)
-    point_data = np.ascontiguousarray(frames.reshape(complete_frames, stride)[:, :point_bytes])
-    if layout.scale < 0:
-        values = layout.number_format.floats(point_data).reshape(complete_frames, layout.num_points, 4)
-        xyz = values[..., :3]
+    declared_layouts = [layout for layout in layouts if layout[0] in point_counts]
+    if fitting_layouts:
+        best = fitting_layouts[0]
+        if len({layout[2] for layout in fitting_layouts}) > 1:
+            scores = [score(layout) for layout in fitting_layouts]
+            best = fitting_layouts[int(np.argmin(scores))]
+        if best is not primary:
+            # The declared layout does not fill the file but another does: a cut file can fit a
+            # wrong layout by chance, so a declared layout wins if the data clearly prefer it.
+            challengers = [layout for layout in declared_layouts if layout[3] is None and layout[2] != best[2]]
+            if challengers:
+                scores = [score(layout) for layout in challengers]
+                if min(scores) < 0.5 * score(best):
+                    best = challengers[int(np.argmin(scores))]
     else:
-        values = layout.number_format.ints(point_data).reshape(complete_frames, layout.num_points, 4)
-        xyz = values[..., :3] * layout.scale
-    visible = values[..., 3] >= 0  # negative residual word: missing (NaN residual too)
+        best = declared_layouts[0]
+        if len({layout[2] for layout in declared_layouts}) > 1:
+            scores = [score(layout) for layout in declared_layouts]
+            best = declared_layouts[int(np.argmin(scores))]
+    num_points, analog, stride, fitting = best
 
-    parameters = layout.parameters
-    declared_units = next(iter(parameters["POINT:UNITS"].strings()), "") if "POINT:UNITS" in parameters else ""
-    units_choice = choose_setting(units, declared_units or DEFAULT_UNITS, argument="units",
-                                  declared_field="POINT:UNITS" if declared_units
-                                  else f"POINT:UNITS (absent, C3D default {DEFAULT_UNITS})")
-    y_screen = next(iter(parameters["POINT:Y_SCREEN"].strings()), "") if "POINT:Y_SCREEN" in parameters else ""
-    up_axis_choice = choose_setting(up_axis, y_screen or DEFAULT_Y_SCREEN, argument="up_axis",
-                                    declared_field="POINT:Y_SCREEN" if y_screen
-                                    else f"POINT:Y_SCREEN (absent, assumed {DEFAULT_Y_SCREEN})")
+    if fitting is not None:
+        frames_field, num_frames = fitting
+    else:
+        frames_field, num_frames = _declared_frames(frame_counts, available // stride)
+    complete = min(num_frames, available // stride) if stride else 0
 
-    return assemble_take(
-        xyz,
-        path=path,
-        fps=layout.rate,
-        fps_field=layout.rate_field,
-        units=units_choice,
-        up_axis=up_axis_choice,
-        raw_labels=_point_labels(parameters, layout.num_points),
-        first_frame=layout.first_frame,
-        visible=visible,
-        extra_skipped={SKIP_TRUNCATED: layout.num_frames - complete_frames},
-    )
+    # Say what disagreed and what was chosen.
+    if (used_points is not None and used_points != header_points) or num_points not in point_counts:
+        said = (f"POINT:USED and header word 2 say {used_points} points per frame" if used_points == header_points
+                else f"POINT:USED says {used_points} points per frame, header word 2 says {header_points}")
+        how = f"{num_frames} frames of {num_points} points fill it exactly" if fitting \
+            else f"its frames line up as {num_points} points"
+        notes.append(("POINT:USED", f"{said}; the data section disagrees ({how}): "
+                      f"reading {num_points}"))
+    if analog != analog_words[0]:
+        how = "no analog data is stored" if analog == 0 else "ANALOG:USED x ANALOG:RATE / POINT:RATE"
+        notes.append(("header word 3", f"says {analog_words[0]} analog words per frame; the data section holds "
+                      f"{analog} ({how})"))
+    disagreeing = sorted({f"{name} says {count}" for name, count, _ in frame_counts if count != num_frames})
+    if fitting is not None and disagreeing:
+        notes.append(("frame count", f"{'; '.join(disagreeing)}; the data section holds {num_frames} "
+                      f"frames ({frames_field}): reading {num_frames}"))
+    if complete < num_frames:
+        notes.append(("data section", f"the file ends after {complete} of the {num_frames} frames that "
+                      f"{frames_field} declares: {num_frames - complete} truncated frame(s) dropped"))
+    elif fitting is None and available > num_frames * stride + DATA_PADDING_BYTES:
+        extra = available - num_frames * stride
+        notes.append(("data section", f"{extra} bytes ({extra // stride} frames' worth) follow the "
+                      f"{num_frames} frames that {frames_field} declares; ignored"))
+    if complete == 0:
+        raise TakeReadError(path, f"the data section ({available} bytes from byte {data_start}) holds no "
+                            f"complete frame of {stride} bytes", field="data section", frame=0)
+
+    first_frame = header_first
+    if trial_first is not None and trial_last is not None and trial_last - trial_first + 1 == num_frames:
+        first_frame = trial_first
+
+    return _Layout(number_format=number_format, parameters=parameters, num_points=num_points,
+                   analog_words=analog, word_bytes=word_bytes, scale=scale, scale_field=scale_field,
+                   data_start=data_start, available=available, num_frames=num_frames,
+                   complete_frames=complete, first_frame=first_frame, rate=rate, rate_field=rate_field,
+                   notes=notes)
 
 
-def _point_labels(parameters: dict[str, _Parameter], num_points: int) -> list[str] | None:
+def _declared_frames(frame_counts: list[tuple[str, int, bool]], held: int) -> tuple[str, int]:
+    """(field, count) when no count fills the data section: the most trusted count that is
+    not below what the file holds (a cut file holds fewer frames than declared, never more),
+    16-bit counts unwrapped past 65535 by the data size; else the most trusted count."""
+    for field_name, count, sixteen_bits in frame_counts:
+        if sixteen_bits and held > 0xFFFF and count < held:
+            if count == 0xFFFF:  # clamped: the true count is unknown, at least what is held
+                return field_name + ", clamped at 65535 (frames from the data size)", held
+            count += 65536 * -(-(held - count) // 65536)
+            field_name += ", its 16-bit count wrapped past 65535"
+        if count >= held:
+            return field_name, count
+    return frame_counts[0][0], frame_counts[0][1]
+
+
+def _unique(values) -> list:
+    out = []
+    for value in values:
+        if value is not None and value not in out:
+            out.append(value)
+    return out
+
+
+def _analog_word_candidates(declared: _Declared, rate: float) -> list[int]:
+    """Analog words per frame: header word 3, ANALOG:USED x ANALOG:RATE / POINT:RATE when
+    that ratio is an integer, and 0 (CMU and others declare analog data they never wrote)."""
+    candidates = [declared.header_uint(HEADER_ANALOG_WORDS)]
+    channels, analog_rate = declared.count("ANALOG:USED"), declared.number("ANALOG:RATE")
+    if channels is not None and analog_rate and math.isfinite(analog_rate) and math.isfinite(rate) and rate > 0:
+        ratio = analog_rate / rate
+        if abs(ratio - round(ratio)) < 1e-3:
+            candidates.append(channels * int(round(ratio)))
+    elif channels is not None and analog_rate is None:
+        candidates.append(channels)  # ANALOG:RATE absent (BTS): one sample per frame
+    candidates.append(0)
+    return _unique(candidates)
+
+
+def _read_frames(handle, layout_start: int, stride: int, first: int, count: int) -> np.ndarray:
+    handle.seek(layout_start + first * stride)
+    raw = handle.read(count * stride)
+    count = len(raw) // stride
+    return np.frombuffer(raw, dtype=np.uint8, count=count * stride).reshape(count, stride)
+
+
+def _decode_values(raw: np.ndarray, num_points: int, word_bytes: int, number_format: _NumberFormat,
+                   scale: float) -> np.ndarray:
+    """(F, stride) frame bytes -> (F, N, 4) float64: x, y, z in file units, residual word."""
+    point_data = np.ascontiguousarray(raw[:, :num_points * 4 * word_bytes])
+    frames = raw.shape[0]
+    if word_bytes == 4:
+        return number_format.floats(point_data).reshape(frames, num_points, 4)
+    values = number_format.ints(point_data).reshape(frames, num_points, 4).astype(np.float64)
+    values[..., :3] *= scale
+    return values
+
+
+def _present(values: np.ndarray, word_bytes: int, ignore_residuals: bool) -> np.ndarray:
+    """(..., 4) values -> (...) bool: the point is present (see the module docstring)."""
+    xyz = values[..., :3]
+    stored = ~np.isnan(xyz).all(axis=-1)
+    if ignore_residuals:  # the writers' placeholders stay missing: (0, 0, 0), SIMI's (-1e9, -1e9, -1e9)
+        return stored & ~((xyz[..., 0] == xyz[..., 1]) & (xyz[..., 1] == xyz[..., 2]))
+    word = values[..., 3]
+    if word_bytes == 2:
+        return stored & (word >= 0)
+    # A float residual word is a signed 16-bit integer stored as a float: 32768..65535 are
+    # the negative words (65535 = -1). Values beyond 16 bits carry only their sign.
+    return stored & (word >= 0) & ~((word >= 32768) & (word < 65536))
+
+
+def _alignment_score(handle, data_start: int, available: int, num_points: int, stride: int, word_bytes: int,
+                     number_format: _NumberFormat, scale: float) -> float:
+    """How badly `stride` explains the data (lower is better, ~0 for the true layout).
+
+    A wrong stride shifts every frame against the last: points jump between frames, and in
+    float files the residual slot holds coordinates, which are rarely whole numbers. Looks at
+    a few runs of consecutive frames spread over the data the file holds."""
+    held = available // stride
+    if held < 2:
+        return math.inf
+    run = min(ALIGNMENT_FRAMES // 4, held)
+    starts = np.unique(np.linspace(0, held - run, 4).astype(np.int64))
+    runs = [_decode_values(_read_frames(handle, data_start, stride, int(start), run), num_points, word_bytes,
+                           number_format, scale) for start in starts]
+    penalty = 0.0
+    if word_bytes == 4:
+        words = np.concatenate([values[..., 3].reshape(-1) for values in runs])
+        with np.errstate(invalid="ignore"):
+            in_range = np.isfinite(words) & (np.abs(words) <= 65535)
+            fractional = in_range & (words != np.round(words))
+        penalty += float((fractional | ~np.isfinite(words)).mean())  # huge whole words: no evidence
+    steps, present = [], []
+    with np.errstate(invalid="ignore"):
+        for values in runs:
+            xyz = np.where(_present(values, word_bytes, False)[..., None], values[..., :3], np.nan)
+            xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
+            step = np.abs(np.diff(xyz, axis=0)).max(axis=-1)
+            steps.append(step[np.isfinite(step)])
+            present.append(xyz[np.isfinite(xyz[..., 0])])
+    steps, present = np.concatenate(steps), np.concatenate(present)
+    if steps.size < 4 or present.shape[0] < 4:
+        return penalty + 0.5  # no moving points to judge by
+    spread = float((np.percentile(present, 90, axis=0) - np.percentile(present, 10, axis=0)).max())
+    spread = max(spread, float(np.median(np.abs(present))) * 1e-3, 1e-12)
+    moving = steps[steps > 0]  # constant values (zeros read from analog words) say nothing
+    if moving.size == 0:
+        return penalty + 0.5
+    typical = min(float(np.median(moving)) / spread, 1.0)
+    jumps = float((steps > 0.2 * spread).mean())  # a point leaping a fifth of the volume in a frame
+    return penalty + 0.5 * typical + 0.5 * jumps
+
+
+def _point_labels(parameters: dict[str, _Parameter], num_points: int, *, pad: bool = True) -> list[str] | None:
     """POINT:LABELS, then LABELS2, LABELS3, ... (each holds at most 255); '' where short."""
     if "POINT:LABELS" not in parameters:
         return None
     labels = list(parameters["POINT:LABELS"].strings())
     index = 2
-    while f"POINT:LABELS{index}" in parameters and len(labels) < num_points:
+    while f"POINT:LABELS{index}" in parameters and (len(labels) < num_points or not pad):
         labels += parameters[f"POINT:LABELS{index}"].strings()
         index += 1
+    if not pad:
+        return labels
     labels = labels[:num_points]
     return labels + [""] * (num_points - len(labels))
+
+
+def _non_marker_groups(parameters: dict[str, _Parameter], labels: list[str] | None) -> dict[str, list[int]]:
+    """Type group ('ANGLES', ...) -> indices of the POINT entries it lists (non-markers)."""
+    if not labels:
+        return {}
+    groups = list(NON_MARKER_GROUPS)
+    if "POINT:TYPE_GROUPS" in parameters:  # Vicon: (parameter, type) pairs
+        for name in parameters["POINT:TYPE_GROUPS"].strings():
+            name = name.strip().upper()
+            if name and name not in groups and name not in MARKER_GROUPS and f"POINT:{name}" in parameters:
+                groups.append(name)
+    by_label: dict[str, list[int]] = {}
+    for index, label in enumerate(labels):
+        for key in {label.strip(), strip_subject_prefix(label)}:
+            by_label.setdefault(key, []).append(index)
+    out: dict[str, list[int]] = {}
+    taken: set[int] = set()
+    for group in groups:
+        parameter = parameters.get(f"POINT:{group}")
+        if parameter is None:
+            continue
+        indices = []
+        for name in parameter.strings():
+            name = name.strip()
+            for index in by_label.get(name, []) if name else []:
+                if index not in taken:
+                    taken.add(index)
+                    indices.append(index)
+        if indices:
+            out[group] = sorted(indices)
+    return out
+
+
+# ------------------------------------------------------------------ units and up axis
+
+
+def _declared_units(text: str) -> tuple[str | None, str | None]:
+    """(canonical units or None, how it was read when it needed interpreting)."""
+    try:
+        return axes.canonical_units(text), None
+    except ValueError:
+        pass
+    key = text.strip().lower().rstrip(".")
+    if len(key) >= MIN_TRUNCATED_UNIT:
+        matches = {units for word, units in UNIT_WORDS.items() if word.startswith(key)}
+        if len(matches) == 1:
+            units = matches.pop()
+            return units, f"{text!r} read as {units} (a unit name cut short by the field's length)"
+    return None, None
+
+
+_AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+
+
+def _signed_axis(text: str) -> tuple[int, int] | None:
+    """'+Z' -> (2, +1), '-x' -> (0, -1), 'y' -> (1, +1); None if not an axis."""
+    key = text.strip().lower()
+    sign = -1 if key.startswith("-") else 1
+    key = key.lstrip("+-").strip()
+    return (_AXIS_INDEX[key], sign) if key in _AXIS_INDEX else None
+
+
+def _axis_name(axis: tuple[int, int]) -> str:
+    return ("+" if axis[1] > 0 else "-") + "XYZ"[axis[0]]
+
+
+def _core_mapping(vertical: tuple[int, int]) -> tuple[tuple[int, int, int], tuple[float, float, float], str]:
+    """(perm, signs, source_up_axis): core[..., i] = signs[i] * file[..., perm[i]].
+
+    The file's `vertical` axis is first turned to +Z (or +Y) by a proper rotation (a signed
+    axis permutation with determinant +1), then converted as usual (Z up: (x, y, z) ->
+    (x, z, -y)). +Z and +Y give exactly what ``axes.to_core`` gives."""
+    axis, sign = vertical
+    if axis == 1:  # Y up: +Y as is; -Y turned by 180 degrees about X: (x, -y, -z)
+        return (0, 1, 2), (1.0, float(sign), float(sign)), "y"
+    if axis == 2:  # Z up: +Z as is; -Z turned by 180 degrees about X: (x, -y, -z)
+        to_z_up = ((0, 1.0), (1, float(sign)), (2, float(sign)))
+    else:          # X up: +X -> (y, z, x); -X -> (y, -z, -x) (both proper rotations)
+        to_z_up = ((1, 1.0), (2, float(sign)), (0, float(sign)))
+    # Z-up file (a, b, c) -> core (a, c, -b)
+    (pa, sa), (pb, sb), (pc, sc) = to_z_up
+    return (pa, pc, pb), (sa, sc, -sb), "z"
+
+
+def _subject_evidence(sample: np.ndarray, present: np.ndarray, labels: list[str] | None,
+                      raw_labels: list[str] | None) -> dict:
+    """What the sampled frames say about size and vertical, in file units.
+
+    size: median over frames (and subjects) of the largest per-axis extent of the markers;
+    extents: the per-axis medians; markers: median markers per frame; values: the present
+    coordinates (for the floor test); head_minus_feet: median head minus median feet."""
+    evidence = {"size": None, "extents": None, "head_minus_feet": None, "values": None, "markers": 0}
+    if sample.size == 0:
+        return evidence
+    xyz = np.where(present[..., None], sample[..., :3], np.nan)
+    xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
+    groups: dict[str, list[int]] = {}  # one subject per label prefix ('Human1:HEAD')
+    for index, label in enumerate(raw_labels or [""] * xyz.shape[1]):
+        groups.setdefault(label.rsplit(":", 1)[0] if ":" in label else "", []).append(index)
+    extents = []
+    for indices in groups.values():
+        part = xyz[:, indices]
+        counts = np.isfinite(part[..., 0]).sum(axis=1)
+        frames = counts >= min(SUBJECT_MARKERS, max(2, len(indices)))
+        if frames.any():
+            extents.append(np.nanmax(part[frames], axis=1) - np.nanmin(part[frames], axis=1))
+    if extents:
+        extents = np.concatenate(extents)
+        evidence["extents"] = np.median(extents, axis=0)
+        evidence["size"] = float(np.median(extents.max(axis=1)))
+        evidence["markers"] = int(np.median(np.isfinite(xyz[..., 0]).sum(axis=1)))
+    values = xyz[np.isfinite(xyz[..., 0])]
+    evidence["values"] = values if len(values) else None
+    if labels:
+        names = [label.upper() for label in labels]
+        head = [i for i, name in enumerate(names)
+                if name in HEAD_NAMES or any(part in name for part in HEAD_PARTS)]
+        feet = [i for i, name in enumerate(names)
+                if any(part in name for part in FOOT_PARTS) or name.endswith(FOOT_ENDS)]
+        if head and feet:
+            head_xyz, feet_xyz = xyz[:, head].reshape(-1, 3), xyz[:, feet].reshape(-1, 3)
+            head_xyz = head_xyz[np.isfinite(head_xyz[:, 0])]
+            feet_xyz = feet_xyz[np.isfinite(feet_xyz[:, 0])]
+            if len(head_xyz) and len(feet_xyz):
+                evidence["head_minus_feet"] = np.median(head_xyz, axis=0) - np.median(feet_xyz, axis=0)
+    return evidence
+
+
+class _Vertical:
+    """Tests of a candidate vertical against the evidence (see ``_choose_vertical``)."""
+
+    def __init__(self, evidence: dict):
+        self.evidence = evidence
+        extents, size = evidence["extents"], evidence["size"]
+        self.shape_known = extents is not None and evidence["markers"] >= SUBJECT_MARKERS and extents.max() > 0
+        self.by_labels = None
+        difference = evidence["head_minus_feet"]
+        if difference is not None and size:
+            order = np.argsort(-np.abs(difference))
+            if abs(difference[order[0]]) >= 2 * abs(difference[order[1]]) \
+                    and abs(difference[order[0]]) >= 0.3 * size:
+                self.by_labels = (int(order[0]), 1 if difference[order[0]] > 0 else -1)
+
+    def floor(self, axis: tuple[int, int]) -> bool:
+        """The subject stands on a floor at 0 along `axis`: nearly all points above it, the
+        lowest close to it (labs put the origin on the floor)."""
+        values, size = self.evidence["values"], self.evidence["size"]
+        if not self.shape_known or values is None or not size:
+            return False
+        along = values[:, axis[0]] * axis[1]
+        nonzero = along[along != 0]
+        if nonzero.size == 0 or (nonzero > 0).mean() < 0.9:
+            return False
+        return abs(float(np.percentile(along, 1))) <= 0.15 * size
+
+    def tall(self, axis: int) -> bool:
+        extents = self.evidence["extents"]
+        return self.shape_known and extents[axis] >= 0.67 * extents.max()
+
+    def largest(self, axis: int) -> bool:
+        return self.shape_known and axis == int(np.argmax(self.evidence["extents"]))
+
+    def ratio(self) -> float:
+        if not self.shape_known:
+            return 1.0
+        ordered = np.sort(self.evidence["extents"])[::-1]
+        return float(ordered[0] / max(ordered[1], 1e-12))
+
+
+def _choose_vertical(declared: _Declared, evidence: dict, override: str | None, path,
+                     notes: list[tuple[str, str]]) -> tuple[tuple[int, int], str]:
+    """(vertical signed axis, the field it came from).
+
+    Metadata silent: head/feet labels, else the axis a floor is found on (the tallest if
+    several), else the axis of the largest extent, else +Z. Metadata present: Y_SCREEN unless
+    the data contradict it: head/feet labels, or Y_SCREEN's axis has neither a floor nor the
+    subject's height while X_SCREEN x Y_SCREEN (a top view) or another axis has both."""
+    if override is not None:
+        axis = _signed_axis(override)
+        if axis is None:
+            raise TakeReadError(path, f"unsupported up axis {override!r} (expected 'y' or 'z', or a signed "
+                                "axis such as '+Z', '-Y', '+X')", field="up_axis= argument")
+        return axis, "up_axis= argument"
+    y_text, x_text = declared.string("POINT:Y_SCREEN"), declared.string("POINT:X_SCREEN")
+    y_screen, x_screen = _signed_axis(y_text), _signed_axis(x_text)
+    test = _Vertical(evidence)
+    all_axes = [(axis, sign) for axis in range(3) for sign in (1, -1)]
+
+    if y_screen is None:
+        silent = "absent" if not y_text else f"{y_text!r} is not an axis"
+        floors = [axis for axis in all_axes if test.floor(axis)]
+        if test.by_labels is not None:
+            vertical, why = test.by_labels, "head markers above feet markers"
+        elif floors:
+            vertical = max(floors, key=lambda axis: evidence["extents"][axis[0]])
+            why = "the subject stands on a floor along it"
+        elif test.ratio() >= 1.3:
+            axis = int(np.argmax(evidence["extents"]))
+            vertical, why = (axis, 1), "the axis of the subject's largest extent"
+        else:
+            vertical, why = _signed_axis(DEFAULT_VERTICAL), "the data do not tell; the C3D convention"
+        notes.append(("POINT:Y_SCREEN", f"{silent}: vertical taken as {_axis_name(vertical)} ({why})"))
+        return vertical, "POINT:Y_SCREEN (absent: from the data)"
+
+    fields = "POINT:Y_SCREEN"
+    top_view = None
+    if x_screen is not None and x_screen[0] != y_screen[0]:
+        fields = "POINT:X_SCREEN/Y_SCREEN"
+        cyclic = (x_screen[0], y_screen[0]) in ((0, 1), (1, 2), (2, 0))
+        top_view = (3 - x_screen[0] - y_screen[0], x_screen[1] * y_screen[1] * (1 if cyclic else -1))
+    flipped = (y_screen[0], -y_screen[1])
+
+    def top_view_note(vertical):
+        return (fields, f"{x_text!r} / {y_text!r} describe a top view: the subject stands along "
+                f"{_axis_name(vertical)} (the axis out of the screen), read as up")
+
+    if test.by_labels is not None:
+        vertical = test.by_labels
+        if vertical == y_screen:
+            return vertical, "POINT:Y_SCREEN"
+        if top_view is not None and vertical[0] == top_view[0]:
+            notes.append(top_view_note(vertical))
+        else:
+            notes.append((fields, f"Y_SCREEN says {y_text!r} but head markers are above feet markers along "
+                          f"{_axis_name(vertical)}: read {_axis_name(vertical)} as up"))
+        return vertical, "POINT:Y_SCREEN (corrected from the data)"
+    if not test.shape_known or (test.floor(y_screen) and test.tall(y_screen[0])):
+        return y_screen, "POINT:Y_SCREEN"
+    if top_view is not None:
+        for vertical in (top_view, (top_view[0], -top_view[1])):
+            if test.floor(vertical) and test.largest(vertical[0]):
+                notes.append(top_view_note(vertical))
+                return vertical, "POINT:Y_SCREEN (top view)"
+    if test.floor(flipped) and test.tall(flipped[0]):
+        notes.append((fields, f"Y_SCREEN says {y_text!r} but the subject stands on a floor along "
+                      f"{_axis_name(flipped)}: read {_axis_name(flipped)} as up"))
+        return flipped, "POINT:Y_SCREEN (sign corrected from the data)"
+    for vertical in all_axes:
+        if vertical[0] != y_screen[0] and test.floor(vertical) and test.largest(vertical[0]) and test.ratio() >= 1.5:
+            notes.append((fields, f"{y_text!r} is not the subject's vertical: the subject stands on a floor along "
+                          f"{_axis_name(vertical)}, its largest extent; read {_axis_name(vertical)} as up"))
+            return vertical, "POINT:Y_SCREEN (contradicted by the data)"
+    return y_screen, "POINT:Y_SCREEN"
+
+
+def _choose_units(declared: _Declared, evidence: dict, override: str | None, path,
+                  notes: list[tuple[str, str]]) -> tuple[str, str]:
+    """(canonical units, field): the override, POINT:UNITS or the default, then plausibility."""
+    if override is not None:
+        return checked_units((override, "units= argument"), path), "units= argument"
+    text = declared.string("POINT:UNITS")
+    if text:
+        units, how = _declared_units(text)
+        if units is None:
+            checked_units((text, "POINT:UNITS"), path)  # raises, naming the field and the override
+        if how:
+            notes.append(("POINT:UNITS", how))
+        units_field = "POINT:UNITS"
+    else:
+        units, units_field = DEFAULT_UNITS, f"POINT:UNITS (absent, C3D default {DEFAULT_UNITS})"
+    units_name = units_field.split(" ")[0]
+    better, message = plausible_units(evidence["size"], evidence["markers"], units)
+    if message:
+        notes.append((units_name, message))
+        return better, f"{units_name} (implausible: {units} read as {better})"
+    return units, units_field
+
+
+# ------------------------------------------------------------------------------- reader
+
+
+def read_c3d(path, *, units: str | None = None, up_axis: str | None = None, keep_non_markers: bool = False,
+             ignore_residuals: bool = False) -> MarkerTake:
+    """Read the 3D points of a C3D file (see the module docstring for how fields are weighed).
+
+    units / up_axis override POINT:UNITS / the vertical (up_axis: 'y', 'z' or a signed axis
+    such as '-Z'). keep_non_markers: keep model outputs (angles, forces, ...) as points;
+    they are converted like positions and never invalidate a frame. ignore_residuals: read
+    every stored point (for writers that flag all points invalid, SIMI); placeholders whose
+    three coordinates are equal ((0, 0, 0), (-1e9, -1e9, -1e9)) stay missing.
+    """
+    path = Path(path)
+    with path.open("rb") as handle:
+        size = os.fstat(handle.fileno()).st_size
+        layout = _read_layout(handle, size, path)
+        return _read_points(handle, layout, path, units=units, up_axis=up_axis,
+                            keep_non_markers=keep_non_markers, ignore_residuals=ignore_residuals)
+
+
+def _read_points(handle, layout: _Layout, path, *, units, up_axis, keep_non_markers, ignore_residuals) -> MarkerTake:
+    notes = list(layout.notes)
+    parameters = layout.parameters
+    num_points, frames = layout.num_points, layout.complete_frames
+    raw_labels = _point_labels(parameters, num_points)
+    groups = _non_marker_groups(parameters, raw_labels)
+    non_marker = np.zeros(num_points, dtype=bool)
+    for indices in groups.values():
+        non_marker[indices] = True
+    kept = np.arange(num_points) if keep_non_markers else np.flatnonzero(~non_marker)
+    columns = slice(None) if kept.size == num_points else kept  # a view, not a copy, when all are kept
+    non_markers = {group: [raw_labels[i] for i in indices] for group, indices in groups.items()}
+    if groups:
+        count = int(non_marker.sum())
+        listing = ", ".join(f"{len(labels)} {group}" for group, labels in non_markers.items())
+        notes.append(("POINT entries", f"{count} of {num_points} are model outputs, not markers ({listing}): "
+                      + ("kept as points" if keep_non_markers else "left out (listed in take.non_markers)")))
+    if kept.size == 0:
+        raise TakeReadError(path, f"all {num_points} POINT entries are model outputs ({', '.join(groups)}), "
+                            "no marker; pass keep_non_markers=True to read them", field="POINT:LABELS")
+
+    # Evidence for units and up axis, from frames spread over the take (markers only).
+    markers = np.flatnonzero(~non_marker)
+    picks = np.unique(np.linspace(0, frames - 1, min(frames, SAMPLE_FRAMES)).astype(np.int64))
+    sample = np.concatenate([_decode_values(_read_frames(handle, layout.data_start, layout.stride, int(f), 1),
+                                            num_points, layout.word_bytes, layout.number_format, layout.scale)
+                             for f in picks])[:, markers]
+    sample_present = _present(sample, layout.word_bytes, ignore_residuals)
+    if not sample_present.any() and not ignore_residuals:
+        # Nothing present in the sample: is every point of the file flagged missing although
+        # coordinates are stored (SIMI)? Then say how to read them, rather than "no usable frame".
+        any_present = any_stored = False
+        for raw in _chunks(handle, layout, 0, frames):
+            values = _decode_values(raw, num_points, layout.word_bytes, layout.number_format, layout.scale)[:, markers]
+            if _present(values, layout.word_bytes, False).any():
+                any_present = True
+                break
+            any_stored = any_stored or bool((np.isfinite(values[..., :3]).all(axis=-1)
+                                             & (values[..., :3] != 0).any(axis=-1)).any())
+        if any_stored and not any_present:
+            raise TakeReadError(path, f"every point of all {frames} frames is flagged missing (residual word < 0) "
+                                "although coordinates are stored; pass ignore_residuals=True to read them anyway",
+                                field="point residuals")
+    marker_labels = None if raw_labels is None else [strip_subject_prefix(raw_labels[i]) for i in markers]
+    marker_raw = None if raw_labels is None else [raw_labels[i] for i in markers]
+    declared = _Declared(b"", layout.number_format, parameters)
+    evidence = _subject_evidence(sample, sample_present, marker_labels, marker_raw)
+    source_units, units_field = _choose_units(declared, evidence, units, path, notes)
+    vertical, up_field = _choose_vertical(declared, evidence, up_axis, path, notes)
+    perm, signs, source_up_axis = _core_mapping(vertical)
+    metres = axes.METRES_PER_UNIT[source_units]
+
+    # The data section, chunk by chunk, straight into the core-convention array.
+    points = np.empty((frames, kept.size, 3), dtype=np.float64)
+    visible = np.empty((frames, kept.size), dtype=bool)
+    exempt = non_marker[kept]
+    position = 0
+    for raw in _chunks(handle, layout, 0, frames):
+        values = _decode_values(raw, num_points, layout.word_bytes, layout.number_format, layout.scale)[:, columns]
+        end = position + values.shape[0]
+        present = _present(values, layout.word_bytes, ignore_residuals)
+        if exempt.any():  # model outputs never invalidate a frame: corrupt samples are missing
+            present[:, exempt] &= np.isfinite(values[:, exempt, :3]).all(axis=-1)
+        visible[position:end] = present
+        for axis in range(3):
+            column = values[..., perm[axis]] * metres
+            points[position:end, :, axis] = column if signs[axis] > 0 else -column
+        position = end
+
+    return assemble_take(
+        points,
+        path=path,
+        fps=layout.rate,
+        fps_field=layout.rate_field,
+        units=(source_units, units_field),
+        up_axis=(source_up_axis, up_field),
+        raw_labels=None if raw_labels is None else [raw_labels[i] for i in kept],
+        first_frame=layout.first_frame,
+        visible=visible,
+        extra_skipped={SKIP_TRUNCATED: layout.num_frames - frames},
+        notes=notes,
+        in_core=True,
+        non_markers={} if keep_non_markers else non_markers,
+        source_vertical=_axis_name(vertical),
+        warn_stacklevel=5,  # the caller of read_c3d
+    )
+
+
+def _chunks(handle, layout: _Layout, first: int, count: int):
+    """The frames' bytes, (frames, stride) uint8, a few MB at a time."""
+    per_chunk = max(1, READ_CHUNK_BYTES // layout.stride)
+    for start in range(first, first + count, per_chunk):
+        yield _read_frames(handle, layout.data_start, layout.stride, start, min(per_chunk, first + count - start))
+
+
+def c3d_file_coordinates(take: MarkerTake) -> np.ndarray:
+    """The take's points back in its C3D file's units and axes (inverse of the reader's
+    conversion, using ``source_units`` and ``source_vertical``): for comparing with other
+    readers."""
+    vertical = _signed_axis(take.source_vertical or ("+Y" if take.source_up_axis == "y" else "+Z"))
+    perm, signs, _ = _core_mapping(vertical)
+    out = np.empty_like(take.points)
+    for axis in range(3):
+        out[..., perm[axis]] = take.points[..., axis] * signs[axis]
+    return out / axes.METRES_PER_UNIT[take.source_units]
 
 
 # ---------------------------------------------------------------------------------- writer
@@ -400,14 +1086,28 @@ def _encode_parameter_section(records: list[tuple[bytes, bytes]], number_format:
     return bytes(out.ljust(num_blocks * BLOCK_BYTES, b"\x00"))
 
 
+def _residual_words(residuals, missing: np.ndarray, step: float) -> np.ndarray:
+    """Word 4 for per-sample residuals (file units): the residual in the low byte, in steps of
+    |POINT:SCALE| (`step`), camera mask 0. Residual 0 (interpolated / not measured) stays 0,
+    positive residuals become 1..255 steps (never 0), NaN or negative ones -1 (missing)."""
+    residuals = np.asarray(residuals, dtype=np.float64)
+    if residuals.shape != missing.shape:
+        raise ValueError(f"residuals must have shape {missing.shape} (frames, points), got {residuals.shape}")
+    steps = np.clip(np.rint(np.where(residuals > 0, residuals, 0.0) / step), 1, 255)
+    words = np.where(residuals > 0, steps, 0.0)
+    return np.where(missing | ~(residuals >= 0), RESIDUAL_MISSING, words)
+
+
 def write_c3d(path, take: MarkerTake, *, units: str | None = None, up_axis: str | None = None,
-              processor: str = "intel", integer_scale: float | None = None) -> None:
+              processor: str = "intel", integer_scale: float | None = None,
+              residuals: np.ndarray | None = None) -> None:
     """Write `take` as C3D: points + residuals (0 present, -1 missing), labels, rate, units.
 
     units / up_axis default to the take's source convention. Default number format: Intel
     float32. `processor` ('intel', 'dec', 'mips') and `integer_scale` (> 0: int16 coordinates
     in steps of that many units) exist so tests can exercise every format the reader accepts.
     Invalid frames are written with every point missing.
+    `residuals` (F, N) in the file's units, per sample, instead of 0 / -1 (see _residual_words).
     """
     if processor not in PROCESSOR_NAMES:
         raise ValueError(f"processor must be one of {sorted(PROCESSOR_NAMES)}, got {processor!r}")
@@ -424,6 +1124,9 @@ def write_c3d(path, take: MarkerTake, *, units: str | None = None, up_axis: str 
     xyz = axes.from_core(take.exported_points(), units, up_axis)
     missing = np.isnan(xyz[..., 0])
     residual = np.where(missing, RESIDUAL_MISSING, RESIDUAL_PRESENT)[..., None]
+    if residuals is not None:
+        residual = _residual_words(residuals, missing, integer_scale or abs(FLOAT_FORMAT_SCALE))[..., None]
+        missing = residual[..., 0] < 0
     xyz = np.where(missing[..., None], 0.0, xyz)
     if integer_scale is None:
         scale = FLOAT_FORMAT_SCALE

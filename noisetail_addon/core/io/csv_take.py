@@ -21,9 +21,13 @@ Long form, unlabeled, one row per point (a variable number of points per frame):
     timeline. Frames with more than MAX_POINTS_PER_FRAME points are skipped.
 
 Both forms: frame numbers are integers; the smallest is ``first_frame``, and numbers missing
-between it and the largest become empty frames (counted as ``frame_number_gap``). CSV holds
-no metadata, so the frame rate must be given (``fps=``) and units / up axis are arguments
-(default metres, Y up: the core convention).
+between it and the largest become empty frames (counted as ``frame_number_gap``). A row whose
+frame number is not an integer cannot be placed on the timeline: it is left out, counted as
+``bad_frame_number`` (rows; in the wide form one row is one frame) and reported in a warning;
+a file with no row numbered at all is an error. CSV holds no metadata, so the frame rate must
+be given (``fps=``) and units / up axis are arguments (default metres, Y up: the core
+convention; without ``units=``, a subject that would be implausibly large or small in metres
+is read in the units that fit, with a warning).
 """
 
 from __future__ import annotations
@@ -34,8 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from . import axes
-from .take import (MAX_POINTS_PER_FRAME, SKIP_FRAME_GAP, SKIP_UNPARSEABLE, MarkerTake, TakeReadError,
-                   assemble_take, choose_setting, parse_frame_number, parse_text_values)
+from .take import (MAX_POINTS_PER_FRAME, SKIP_BAD_FRAME_NUMBER, SKIP_FRAME_GAP, SKIP_UNPARSEABLE, MarkerTake,
+                   TakeReadError, assemble_take, choose_setting, parse_frame_number, parse_text_values,
+                   plausible_units, subject_size)
 
 FRAME_COLUMN = "frame"
 LONG_FORM_HEADER = [FRAME_COLUMN, "x", "y", "z"]
@@ -89,13 +94,22 @@ def read_csv_take(path, *, fps: float | None = None, units: str | None = None,
     if not rows:
         raise TakeReadError(path, "no data rows (zero frames)", field="data")
 
-    frame_numbers = []
+    frame_numbers, kept_rows, bad_rows = [], [], []
     for row_number, row in enumerate(rows, start=2):
         number = parse_frame_number(row[0])
         if number is None:
-            raise TakeReadError(path, f"row {row_number}: frame number {row[0]!r} is not an integer",
-                                field=FRAME_COLUMN)
+            bad_rows.append(f"row {row_number} ({row[0]!r})")
+            continue
         frame_numbers.append(number)
+        kept_rows.append(row)
+    notes = []
+    if bad_rows:
+        if not kept_rows:
+            raise TakeReadError(path, f"no row has an integer frame number (first: {bad_rows[0]})",
+                                field=FRAME_COLUMN)
+        shown = ", ".join(bad_rows[:5]) + (f", ... ({len(bad_rows) - 5} more)" if len(bad_rows) > 5 else "")
+        notes.append((FRAME_COLUMN, f"{len(bad_rows)} row(s) whose frame number is not an integer left out: {shown}"))
+    rows = kept_rows
     first_frame, slots, num_frames = _frame_slots(frame_numbers, path)
 
     long_form = [name.lower() for name in header] == LONG_FORM_HEADER
@@ -124,19 +138,28 @@ def read_csv_take(path, *, fps: float | None = None, units: str | None = None,
         points[slots] = values.reshape(len(rows), len(labels), 3)
         point_counts = None
 
+    units_choice = choose_setting(units, axes.CORE_UNITS, argument="units",
+                                  declared_field="CSV units (not stored; default metres)")
+    if units is None:  # no units stored: a subject 1,700 m tall is in millimetres
+        better, message = plausible_units(*subject_size(points), axes.CORE_UNITS)
+        if message:
+            notes.append(("CSV units", message))
+            units_choice = (better, f"CSV units (not stored; {better} from the data)")
+
     return assemble_take(
         points,
         path=path,
         fps=fps,
         fps_field="fps= argument",
-        units=choose_setting(units, axes.CORE_UNITS, argument="units",
-                             declared_field="CSV units (not stored; default metres)"),
+        units=units_choice,
         up_axis=choose_setting(up_axis, axes.CORE_UP_AXIS, argument="up_axis",
                                declared_field="CSV up axis (not stored; default Y up)"),
         raw_labels=labels,
         first_frame=first_frame,
         point_counts=point_counts,
         rejected={SKIP_UNPARSEABLE: unparseable, SKIP_FRAME_GAP: ~present},
+        extra_skipped={SKIP_BAD_FRAME_NUMBER: len(bad_rows)},
+        notes=notes,
     )
 
 
