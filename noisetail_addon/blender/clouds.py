@@ -2,10 +2,11 @@
 
 Design: the whole take is stored *in the object's own mesh* as F x N loose points (slot-major
 per frame: point ``f * N + n`` is slot n of take frame f) with a ``nt_visible`` boolean attribute
-(and, for landmarks, ``nt_sigma`` and an ``nt_color`` colour attribute). A Geometry Nodes modifier
-("NoiseTail Cloud") turns that into the current frame's points: it makes N points and samples
-position / visibility / colour at index ``(frame - start_frame) * N + slot`` with Sample Index,
-then deletes the invisible ones, so the count varies per frame.
+(and, for landmarks, ``nt_sigma`` and an ``nt_color`` colour attribute; for raw markers that a
+tracking solve labeled, ``nt_label`` and ``nt_color``, the colour of each point's solved label). A
+Geometry Nodes modifier ("NoiseTail Cloud") turns that into the current frame's points: it makes N
+points and samples position / visibility / colour at index ``(frame - start_frame) * N + slot``
+with Sample Index, then deletes the invisible ones, so the count varies per frame.
 
 Why this scales: per frame the node tree touches N points, not F x N (Sample Index reads the
 stored attribute in place); a 72,000-frame, 50-marker take plays at about 0.1 ms per frame in the
@@ -28,6 +29,7 @@ MODIFIER_NAME = "NoiseTail Cloud"
 VISIBLE_ATTRIBUTE = "nt_visible"
 COLOR_ATTRIBUTE = "nt_color"
 SIGMA_ATTRIBUTE = "nt_sigma"
+LABEL_ATTRIBUTE = "nt_label"  # raw markers of a tracking solve: layout marker index per stored point, -1 none
 MARKER_RADIUS = 0.012
 LANDMARK_RADIUS = 0.016
 
@@ -177,9 +179,20 @@ def ensure_node_group() -> bpy.types.NodeTree:
     return group
 
 
+# Materials of a tracking solve's clouds: name, viewport colour, shader reads ``nt_color``, alpha.
+_LABELING_MATERIALS = {
+    "LABELED": ("NoiseTail Labeled Markers", (0.85, 0.85, 0.9, 1.0), True, 1.0),
+    "FILLED": ("NoiseTail Gap-filled Markers", (1.0, 1.0, 1.0, 0.35), False, 0.35),
+}
+FILLED_RADIUS = 0.018  # a see-through white halo where the body put a missing marker
+
+
 def cloud_material(kind: str) -> bpy.types.Material:
     """Shared materials: light grey raw markers; landmarks coloured by the ``nt_color`` attribute
-    (shader) with an orange viewport colour for Workbench's Material mode."""
+    (shader) with an orange viewport colour for Workbench's Material mode; "LABELED" raw markers
+    coloured by their solved label (``nt_color``); "FILLED" gap-filled markers, white, see-through."""
+    if kind in _LABELING_MATERIALS:
+        return _labeling_material(*_LABELING_MATERIALS[kind])
     name = "NoiseTail Markers" if kind == "MARKERS" else "NoiseTail Landmarks"
     material = bpy.data.materials.get(name)
     if material is not None:
@@ -194,6 +207,24 @@ def cloud_material(kind: str) -> bpy.types.Material:
             bsdf.inputs["Base Color"].default_value = material.diffuse_color
     else:
         _attribute_colour_shader(material)
+    return material
+
+
+def _labeling_material(name: str, colour, by_attribute: bool, alpha: float) -> bpy.types.Material:
+    material = bpy.data.materials.get(name)
+    if material is not None:
+        return material
+    material = bpy.data.materials.new(name)
+    material.diffuse_color = colour
+    if by_attribute:
+        _attribute_colour_shader(material)
+        return material
+    if hasattr(material, "use_nodes") and not material.use_nodes:  # always on in 5.0
+        material.use_nodes = True
+    bsdf = next((n for n in material.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"), None)
+    if bsdf is not None:
+        bsdf.inputs["Base Color"].default_value = colour
+        bsdf.inputs["Alpha"].default_value = alpha
     return material
 
 
@@ -235,10 +266,12 @@ def _set_modifier_inputs(modifier, **values) -> None:
 
 
 def create_cloud_object(name: str, points: np.ndarray, *, kind: str, collection, start_frame: int = 1,
-                        radius: float | None = None, sigma: np.ndarray | None = None) -> bpy.types.Object:
+                        radius: float | None = None, sigma: np.ndarray | None = None,
+                        material=None) -> bpy.types.Object:
     """A point object playing back ``points`` (F, N, 3) in core axes, NaN = absent.
 
-    kind: "MARKERS" (raw cloud) or "LANDMARKS" (solved, coloured by ``sigma`` (F, N) metres)."""
+    kind: "MARKERS" (raw cloud) or "LANDMARKS" (solved, coloured by ``sigma`` (F, N) metres).
+    material: instead of the kind's shared material (e.g. ``cloud_material("FILLED")``)."""
     from .convert import sigma_colours
 
     points = np.asarray(points, dtype=np.float64)
@@ -260,7 +293,7 @@ def create_cloud_object(name: str, points: np.ndarray, *, kind: str, collection,
     _set_modifier_inputs(modifier, **{
         "Slots": int(num_slots), "Start Frame": int(start_frame),
         "Radius": float(radius if radius is not None else (MARKER_RADIUS if kind == "MARKERS" else LANDMARK_RADIUS)),
-        "Material": cloud_material(kind),
+        "Material": material if material is not None else cloud_material(kind),
         "Colour by Sigma": sigma is not None,
     })
     settings = obj.noisetail
@@ -269,6 +302,20 @@ def create_cloud_object(name: str, points: np.ndarray, *, kind: str, collection,
     settings.num_slots = num_slots
     settings.start_frame = int(start_frame)
     return obj
+
+
+def set_point_labels(obj, labels: np.ndarray, colours: np.ndarray) -> None:
+    """Colour a raw marker cloud by a tracking solve's labels: ``labels`` (F, N) layout marker index
+    of each stored point (-1 none) as ``nt_label``, ``colours`` (F, N, 4) as ``nt_color`` (which the
+    cloud node group carries to the shown points), and the label-coloured material."""
+    settings = obj.noisetail
+    count = settings.num_frames * settings.num_slots
+    storage.write_attribute(obj.data, LABEL_ATTRIBUTE, "INT", np.asarray(labels).reshape(count))
+    storage.write_attribute(obj.data, COLOR_ATTRIBUTE, "FLOAT_COLOR", np.asarray(colours).reshape(count, 4))
+    modifier = obj.modifiers.get(MODIFIER_NAME)
+    if modifier is not None and modifier.node_group is not None:
+        _set_modifier_inputs(modifier, Material=cloud_material("LABELED"))
+    obj.update_tag()
 
 
 def set_start_frame(obj, start_frame: int) -> None:

@@ -3,8 +3,9 @@
 ``SolvedMotion`` is read from ``core.pipeline.SolveResult`` (or anything with the same fields:
 ``poses (F, J, 3)`` axis-angle SMPL local rotations in core axes, ``trans (F, 3)``, ``betas``,
 ``mocap_framerate``, and optionally ``landmarks (F, L, 3)``, ``sigma (F, L)``, ``frames`` (take
-frame indices of the F solved frames), per-frame residuals, ``report``). Frames whose pose is not
-finite count as unsolved and get no keys.
+frame indices of the F solved frames), per-frame residuals, ``report``, and a tracking solve's
+``point_labels`` / ``marker_points`` / ``marker_filled``). Frames whose pose is not finite count as
+unsolved and get no keys.
 
 ``synthetic_motion`` makes a plausible random-walk motion for tests, the bake benchmark and the
 preview while (or where) the pipeline is not available.
@@ -32,10 +33,23 @@ class SolvedMotion:
     residuals: np.ndarray | None = None   # (F,) metres (RMS per frame), NaN where unsolved
     landmark_names: list[str] | None = None
     report: dict = field(default_factory=dict)
+    # A tracking solve's labeling (None when the solve did not label the take's points):
+    point_labels: np.ndarray | None = None    # (F, N) int: layout marker of each take point, -1 unassigned
+    marker_points: np.ndarray | None = None   # (F, M, 3) labeled trajectories, core axes (NaN: unsolved)
+    marker_filled: np.ndarray | None = None   # (F, M) bool: marker_points is gap-filled from the body
 
     @property
     def num_frames(self) -> int:
         return self.poses.shape[0]
+
+    @property
+    def num_markers(self) -> int:
+        """Layout markers the labeling refers to (0 without labeling)."""
+        if self.marker_points is not None:
+            return int(self.marker_points.shape[1])
+        if self.point_labels is not None and self.point_labels.size:
+            return int(self.point_labels.max()) + 1
+        return 0
 
     @property
     def solved(self) -> np.ndarray:
@@ -119,7 +133,26 @@ def as_solved_motion(result, first_frame: int | None = 0) -> SolvedMotion:
     return SolvedMotion(poses=poses, trans=trans, betas=betas, fps=fps, frames=frames,
                         landmarks=landmarks, sigma=sigma, residuals=residuals,
                         landmark_names=None if names is None else [str(n) for n in names],
-                        report=dict(report))
+                        report=dict(report), **_labeling(result, num_frames))
+
+
+def _labeling(result, num_frames: int) -> dict:
+    """A tracking solve's point_labels / marker_points / marker_filled, shape-checked."""
+    labels, points, filled = (_first(result, name) for name in ("point_labels", "marker_points", "marker_filled"))
+    out = {}
+    if labels is not None:
+        labels = np.asarray(labels).astype(np.int64)
+        if labels.ndim != 2 or labels.shape[0] != num_frames:
+            raise ValueError(f"point_labels must be ({num_frames}, N), got {labels.shape}")
+        out["point_labels"] = labels
+    if points is not None and filled is not None:
+        points, filled = np.asarray(points, dtype=np.float64), np.asarray(filled, dtype=bool)
+        if points.ndim != 3 or points.shape[0] != num_frames or points.shape[2] != 3 \
+                or filled.shape != points.shape[:2]:
+            raise ValueError(f"marker_points / marker_filled must be ({num_frames}, M, 3) / ({num_frames}, M), "
+                             f"got {points.shape} / {filled.shape}")
+        out["marker_points"], out["marker_filled"] = points, filled
+    return out
 
 
 # Arms-down offsets (core axes, axis-angle about +Z) for a relaxed synthetic pose.

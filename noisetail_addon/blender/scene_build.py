@@ -1,6 +1,10 @@
 """Build NoiseTail's objects in a scene: the take's marker cloud, and a solve's result (armature,
 skinned body, landmarks, baked action), all in one collection per take. Shared by the operators
 (main thread) and the headless ``write_blend``; touches bpy, does no solving.
+
+A tracking solve (``SolvedMotion.point_labels`` etc.) also colours the take's raw points by their
+solved label (``nt_label`` / ``nt_color`` on the take's cloud, unassigned grey) and adds a
+"<take> gap-filled markers" cloud of the markers the solved body filled in.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from .motion import SolvedMotion
 
 COLLECTION_PREFIX = "NoiseTail "
 SOLVE_DATA_VERSION = 1
+FILLED_NAME = "gap-filled markers"  # "<take> gap-filled markers": the markers the solved body filled in
 
 
 # ---------------------------------------------------------------------------------- scene & take
@@ -125,9 +130,10 @@ def load_solve_data(mesh) -> tuple[SolvedMotion, list[str]]:
 
 # ---------------------------------------------------------------------------------- result
 def remove_result(arm_obj) -> None:
-    """Delete a result's objects (armature, body, landmarks) and their private data."""
+    """Delete a result's objects (armature, body, landmarks, gap-filled markers) and their private data."""
     settings = arm_obj.noisetail
     doomed = [o for o in (settings.body_object, settings.landmarks_object, arm_obj) if o is not None]
+    doomed += [o for o in bpy.data.objects if o.noisetail.armature_object == arm_obj and o not in doomed]
     data = [settings.solve_data] + [o.data for o in doomed]
     actions = [arm_obj.animation_data.action] if arm_obj.animation_data and arm_obj.animation_data.action else []
     for obj in doomed:
@@ -146,10 +152,10 @@ def remove_result(arm_obj) -> None:
 
 def rename_result(built: dict, take_name: str) -> None:
     """Give a result's objects their plain names ("<take> armature", ...) once they are free."""
-    for key in ("armature", "body", "landmarks"):
+    for key in ("armature", "body", "landmarks", "filled"):
         obj = built.get(key)
         if obj is not None:
-            obj.name = f"{take_name} {key}"
+            obj.name = f"{take_name} {FILLED_NAME if key == 'filled' else key}"
             if obj.data is not None and obj.data.users == 1:
                 obj.data.name = obj.name
     data = built["armature"].noisetail.solve_data
@@ -169,7 +175,10 @@ def build_result(scene, motion: SolvedMotion, body, *, take_obj=None, name: str 
                  report: dict | None = None) -> dict:
     """Armature + skinned body + landmarks + baked action in the take's collection.
 
-    Returns {"collection", "armature", "body", "landmarks", "action"}."""
+    A tracking solve's labeling also colours ``take_obj``'s points by label and adds the gap-filled
+    markers (``"filled"``, None without labeling or when nothing was filled).
+
+    Returns {"collection", "armature", "body", "landmarks", "filled", "action"}."""
     before = {kind: set(getattr(bpy.data, kind)) for kind in _RESULT_DATA}
     try:
         return _build_result(scene, motion, body, take_obj=take_obj, name=name, start_frame=start_frame,
@@ -200,6 +209,7 @@ def _build_result(scene, motion, body, *, take_obj, name, start_frame, body_path
     joint_names = list(body.joint_names)
     if motion.poses.shape[1] != len(joint_names):
         raise ValueError(f"the solve has {motion.poses.shape[1]} joints, body '{body.name}' has {len(joint_names)}")
+    point_labels = take_point_labels(motion, take_obj) if take_obj is not None else None
     arm_obj = armature.build_armature(body, motion.betas, f"{take_name} armature", collection)
     body_obj = armature.build_body_mesh(body, motion.betas, f"{take_name} body", collection, arm_obj)
     rest = armature.bone_rest_rotations(arm_obj, joint_names)
@@ -229,12 +239,51 @@ def _build_result(scene, motion, body, *, take_obj, name, start_frame, body_path
     settings.num_frames = motion.num_frames
     settings.start_frame = int(start_frame)
     settings.report = json.dumps(_jsonable(report if report is not None else motion.report))
-    for obj in (body_obj, landmarks_obj):
+    filled_obj = None
+    if motion.marker_points is not None and motion.marker_filled[motion.solved].any():
+        filled_obj = clouds.create_cloud_object(
+            f"{take_name} {FILLED_NAME}", motion_filled_on_take_frames(motion), kind="LANDMARKS",
+            collection=collection, start_frame=start_frame + int(motion.frames.min(initial=0)),
+            radius=clouds.FILLED_RADIUS, material=clouds.cloud_material("FILLED"))
+        filled_obj.noisetail.take_name = take_name
+        filled_obj.noisetail.fps = motion.fps
+        if motion.landmark_names:
+            filled_obj.noisetail.labels = "\n".join(motion.landmark_names[:motion.num_markers])
+    for obj in (body_obj, landmarks_obj, filled_obj):
         if obj is not None:
             obj.noisetail.armature_object = arm_obj
             obj.noisetail.take_object = take_obj
+    if point_labels is not None:  # last: the take object is not part of a failed build's rollback
+        from ..core.io.labeled import label_colours
+
+        clouds.set_point_labels(take_obj, point_labels, label_colours(point_labels, motion.num_markers))
     return {"collection": collection, "armature": arm_obj, "body": body_obj, "landmarks": landmarks_obj,
-            "action": action}
+            "filled": filled_obj, "action": action}
+
+
+def take_point_labels(motion: SolvedMotion, take_obj) -> np.ndarray | None:
+    """(take frames, slots) layout marker of each stored point of ``take_obj`` (-1: unassigned or
+    a frame the solve did not label), or None when the solve did not label the points."""
+    if motion.point_labels is None:
+        return None
+    settings = take_obj.noisetail
+    if motion.point_labels.shape[1] != settings.num_slots:
+        raise ValueError(f"the solve labeled {motion.point_labels.shape[1]} points per frame, take "
+                         f"'{take_obj.name}' stores {settings.num_slots}")
+    out = np.full((settings.num_frames, settings.num_slots), -1, dtype=np.int64)
+    inside = (motion.frames >= 0) & (motion.frames < settings.num_frames)
+    out[motion.frames[inside]] = motion.point_labels[inside]
+    return out
+
+
+def motion_filled_on_take_frames(motion: SolvedMotion) -> np.ndarray:
+    """The gap-filled markers laid out like ``motion_landmarks_on_take_frames`` (NaN elsewhere)."""
+    first = int(motion.frames.min(initial=0))
+    span = int(motion.frames.max(initial=0)) - first + 1
+    out = np.full((span,) + motion.marker_points.shape[1:], np.nan)
+    out[motion.frames - first] = np.where(motion.marker_filled[..., None], motion.marker_points, np.nan)
+    out[motion.frames[~motion.solved] - first] = np.nan
+    return out
 
 
 def motion_landmarks_on_take_frames(motion: SolvedMotion) -> np.ndarray:
