@@ -245,6 +245,8 @@ def format_summary(report: dict) -> str:
 
 def add_evaluate_real_parser(subcommands):
     """Register ``evaluate-real`` on the CLI's subparsers (``args.run(args)`` runs it)."""
+    from .pipeline import add_stage_arguments
+
     p = subcommands.add_parser("evaluate-real", help="solve a labeled recording blind and score it against its labels")
     p.add_argument("take", help="labeled recording (.c3d/.trc/.csv/.npz)")
     p.add_argument("--json", default=None, help="write the report as JSON")
@@ -256,13 +258,14 @@ def add_evaluate_real_parser(subcommands):
     p.add_argument("--frames", default=None, help="frame range start:stop")
     p.add_argument("--method", default="noise_aware", choices=("noise_aware", "plain", "barron"))
     p.add_argument("--seed", type=int, default=0)
+    add_stage_arguments(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run_evaluate_real_command)
     return p
 
 
 def run_evaluate_real_command(args) -> int:
-    from .pipeline import SolveError, SolveOptions, _Progress, open_landmark_model
+    from .pipeline import SolveError, SolveOptions, _Progress, open_landmark_model, stage_options
 
     model = None
     if not args.labeled:
@@ -274,7 +277,7 @@ def run_evaluate_real_command(args) -> int:
     progress = _Progress(args.quiet)
     try:
         report = evaluate_real(args.take, model, args.labeled, args.corrupt, args.layout, args.body, args.frames,
-                               args.seed, SolveOptions(method=args.method), progress=progress)
+                               args.seed, SolveOptions(method=args.method, **stage_options(args)), progress=progress)
     finally:
         progress.close()
     print(format_summary(report))

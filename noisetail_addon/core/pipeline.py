@@ -83,6 +83,10 @@ class SolveOptions:
     calibrate: bool = True
     calibration_frames: int = 120  # at most this many labeled frames (spread over the take)
     calibration_rounds: int = 3
+    # Label -> calibrate -> label again with the subject's placement, this many times: a first
+    # labeling with another subject's placement is right for most markers; the calibration on
+    # its confident frames moves the rest toward where this subject wears them.
+    calibration_passes: int = 2
 
     def fit_options(self) -> FitOptions:
         return FitOptions(method=self.method, use=self.use, solver=self.solver, sigma_init=self.sigma_init,
@@ -368,6 +372,31 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
     return result
 
 
+def live_tracker(model, body=None, layout=None, betas=None, options=None):
+    """A ``core.track.CausalTracker`` for live frames: the tracking solve's step, forward only.
+
+        tracker = live_tracker(open_landmark_model())      # free body, the model's layout
+        frame = tracker.step(points)                       # (N, 3) metres, Y up -> CausalFrame
+        pose = frame.rot, frame.trans                      # the body's local rotations and root translation
+
+    ``betas``: the subject's shape (e.g. from a calibrated solve of an earlier take; default the
+    mean shape); ``layout``: their calibrated layout, if any (default: the model's)."""
+    from .track import CausalTracker, TrackOptions, Tracker
+
+    opts = SolveOptions.from_any(options)
+    body = _resolve_body(body)
+    layout = _resolve_layout(layout, body, model)
+    fitter = _make_fitter(body, layout, opts)
+
+    def network(points):
+        targets, sigma, _ = model_landmarks(model, np.asarray(points, dtype=np.float64)[None], np.ones(1, bool), 1,
+                                            layout)
+        return targets, sigma
+
+    betas = np.zeros(body.num_betas) if betas is None else np.asarray(betas, dtype=np.float64)
+    return CausalTracker(Tracker(fitter, TrackOptions()), betas, network=network)
+
+
 def _make_fitter(body: BodyModel, layout: Layout, opts: "SolveOptions") -> BodyFitter:
     return BodyFitter(FastLandmarks(LayoutLandmarks(body, layout)), load_pose_prior(opts.prior), opts.fit_options())
 
@@ -398,21 +427,32 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
     tracked = track_take(points, usable, take.fps, tracker, network, betas=opts.betas, progress=progress, cancel=cancel)
     timings.update({f"track_{k}": v for k, v in tracked.timings.items()})
     timings["track_total_s"] = time.perf_counter() - t0
-    if not opts.calibrate or (cancel is not None and cancel.is_set()):
-        return tracked, layout, fitter, None
-    t0 = time.perf_counter()
-    calibrated = _calibrate_subject(take, tracked, body, layout, opts)
-    timings["calibrate_s"] = time.perf_counter() - t0
-    if calibrated is None:
-        return tracked, layout, fitter, None
-    new_layout, betas, summary = calibrated
-    new_fitter = _make_fitter(body, new_layout, opts)
-    # Label again with the subject's placement: every frame's prediction is the calibrated body at
-    # the tracked pose, and the markers tracking left unassigned get a second chance.
-    t0 = time.perf_counter()
-    _fill_in_assignments(tracked, points, new_fitter, betas, tracker)
-    timings["relabel_s"] = time.perf_counter() - t0
-    return tracked, new_layout, new_fitter, _Calibration(betas, summary)
+    calibration = None
+    for _ in range(opts.calibration_passes if opts.calibrate else 0):
+        if cancel is not None and cancel.is_set():
+            break
+        t0 = time.perf_counter()
+        calibrated = _calibrate_subject(take, tracked, body, layout, opts)
+        timings["calibrate_s"] = timings.get("calibrate_s", 0.0) + time.perf_counter() - t0
+        if calibrated is None:
+            break
+        layout, betas, summary = calibrated
+        # Markers tracking never assigned: look for them among the leftover points.
+        from .track.discover import discover_markers
+        confident = np.flatnonzero(tracked.holds)
+        layout, summary["discovered"] = discover_markers(body, layout, betas, tracked.rot[confident],
+                                                         tracked.trans[confident], points[confident],
+                                                         tracked.point_of_marker[confident])
+        fitter = _make_fitter(body, layout, opts)
+        calibration = _Calibration(betas, summary)
+        # Label again with the subject's placement and shape.
+        t0 = time.perf_counter()
+        tracker = Tracker(fitter, TrackOptions())
+        tracked = track_take(points, usable, take.fps, tracker, network, betas=betas, cancel=cancel)
+        timings["relabel_s"] = timings.get("relabel_s", 0.0) + time.perf_counter() - t0
+        for k, v in tracked.timings.items():
+            timings[f"track_{k}"] = timings.get(f"track_{k}", 0.0) + v
+    return tracked, layout, fitter, calibration
 
 
 def _calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout, opts: "SolveOptions"):
@@ -431,36 +471,61 @@ def _calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layou
         result = calibrate_layout(body, layout, labeled_take, options)
     except ValueError:
         return None
-    summary = {"frames": int(len(result.frames)), "seconds": result.seconds,
+    calibrated, relabeled = relabel_swapped_placements(body, layout, result.layout, result.betas)
+    summary = {"relabeled": relabeled, "frames": int(len(result.frames)), "seconds": result.seconds,
                "rmse_before_mm": float(np.sqrt(np.nanmean(result.rmse_before ** 2)) * 1e3),
                "rmse_after_mm": result.summary()["rmse_mm"], "betas": [float(b) for b in result.betas]}
-    return result.layout, result.betas, summary
+    return calibrated, result.betas, summary
 
 
-def _fill_in_assignments(tracked, points: np.ndarray, fitter: BodyFitter, betas: np.ndarray, tracker) -> None:
-    """Assign free points to the markers tracking left unassigned, predicted by ``fitter``'s
-    (calibrated) body at the tracked poses; tracked assignments are kept."""
-    from .track import associate
+# A cycle of labels is re-assigned when the placements it needs lie this much closer (each, and in
+# all) to the shipped placements of the labels it takes.
+RELABEL_GAIN_FRACTION = 0.5
+RELABEL_MIN_GAIN_M = 0.03
+RELABEL_GATE_M = 0.15
 
-    num_markers = fitter.fl.num_markers
-    gate = tracker.options.gate_body
-    frames = np.flatnonzero(np.isfinite(tracked.residual))
-    for start in range(0, len(frames), 1024):
-        idx = frames[start:start + 1024]
-        predicted = fitter.fl(betas, tracked.rot[idx], tracked.trans[idx])[:, :num_markers]
-        for k, f in enumerate(idx):
-            assign = tracked.point_of_marker[f]
-            missing = assign < 0
-            if not missing.any():
-                continue
-            free = points[f].copy()
-            free[assign[~missing]] = np.nan
-            pred = np.where(missing[:, None], predicted[k], np.nan)
-            a = associate(pred, free, gate)
-            new = missing & a.assigned
-            assign[new] = a.point_of_marker[new]
-            tracked.confidence[f, new] = a.confidence[new]
-            tracked.distance[f, new] = a.distance[new]
+
+def relabel_swapped_placements(body: BodyModel, reference: Layout, calibrated: Layout, betas: np.ndarray):
+    """Undo label swaps that a calibration learned. When a first labeling swaps two nearby markers
+    (a wrist bar's two ends, say) over the whole take, the calibration moves each marker to the
+    other's site and the swap then explains the take perfectly. Compared in the rest pose, each
+    swapped marker's calibrated placement lies near the *other* label's reference placement: an
+    optimal assignment of calibrated placements to reference sites finds such cycles, and the
+    labels are given the placements of their own sites. Returns (layout, [relabelled cycles])."""
+    from scipy.optimize import linear_sum_assignment
+
+    def rest(layout):
+        return LayoutLandmarks(body, layout.with_joints([]))(betas)[0]
+
+    ours, theirs = rest(calibrated), rest(reference)
+    distance = np.linalg.norm(ours[:, None] - theirs[None], axis=-1)
+    cost = np.where(distance < RELABEL_GATE_M, distance, 10.0)
+    rows, cols = linear_sum_assignment(cost)
+    target = np.arange(len(ours))
+    target[rows] = cols
+    markers = list(calibrated.markers)
+    relabeled, seen = [], set()
+    for start in range(len(target)):
+        if start in seen or target[start] == start:
+            continue
+        cycle, i = [], start
+        while i not in seen:
+            seen.add(i)
+            cycle.append(i)
+            i = int(target[i])
+        before = distance[cycle, cycle].sum()
+        after = distance[cycle, target[cycle]].sum()
+        if after < RELABEL_GAIN_FRACTION * before and before - after > RELABEL_MIN_GAIN_M * len(cycle):
+            # the points labelled i are marker target[i]: that label takes i's placement
+            for i in cycle:
+                j = int(target[i])
+                m = calibrated.markers[i]
+                markers[j] = type(m)(calibrated.markers[j].label, m.vertex, m.distance_from_skin, m.offset)
+            relabeled.append([calibrated.markers[i].label for i in cycle])
+    if not relabeled:
+        return calibrated, []
+    return Layout(calibrated.name, calibrated.body, markers, list(calibrated.joints), calibrated.description,
+                  calibrated.source_path, dict(calibrated.extra)), relabeled
 
 
 def _attach_labeling(result: "SolveResult", points: np.ndarray, point_of_marker: np.ndarray, confidence: np.ndarray,
@@ -562,6 +627,21 @@ def format_report(report: dict) -> str:
                      f"p95 {report['residual_p95_mm']:.1f} mm; sigma median {report['sigma_median_mm']:.1f} mm")
     if report.get("model"):
         lines.append(f"landmarks: {report['model']}, {report['landmarks_ms_per_frame']:.2f} ms/frame (batched)")
+    tracking = report.get("tracking")
+    if tracking:
+        by = ", ".join(f"{k} {v}" for k, v in tracking["frames_by_track"].items())
+        lines.append(f"labeling: {tracking['frames_holding']}/{report['frames_total']} frames held by tracking "
+                     f"({by}); median {tracking['assigned_markers_median']:.0f} of {tracking['layout_markers']} "
+                     f"markers assigned; network run on {tracking['network_frames']} frames")
+    calibration = report.get("calibration")
+    if calibration:
+        extra = ""
+        if calibration.get("discovered"):
+            extra += f"; found {', '.join(calibration['discovered'])} away from the layout's sites"
+        if calibration.get("relabeled"):
+            extra += "; swapped back " + ", ".join("/".join(c) for c in calibration["relabeled"])
+        lines.append(f"subject calibration: marker RMSE {calibration['rmse_before_mm']:.1f} -> "
+                     f"{calibration['rmse_after_mm']:.1f} mm on {calibration['frames']} labeled frames{extra}")
     ms = report.get("fit_ms_per_frame")
     lines.append(f"time {report['wall_s']:.1f} s ({report['fps']:.1f} frames/s overall"
                  + (f"; fit {ms:.2f} ms/frame wall, {report['fit_cpu_ms_per_frame']:.2f} ms/frame CPU)" if ms else ")"))
@@ -650,9 +730,27 @@ def add_solve_parser(subcommands):
                    "or 'isotropic' (default: pose_gmm)")
     p.add_argument("--window", type=int, default=1, help="frames sharing one sigma per landmark")
     p.add_argument("--smooth", type=float, default=0.0, help="temporal smoothness weight (0: off)")
+    add_stage_arguments(p)
+    p.add_argument("--save-layout", default=None,
+                   help="where to write the subject's calibrated layout (default: OUT stem + _layout.json; "
+                        "reuse it for the next take of the same subject with --layout)")
+    p.add_argument("--labeled-out", default=None, help="also write the take with the solved labels, gaps filled "
+                   "from the body and flagged (.c3d, .trc or .csv)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(run=run_solve_command)
     return p
+
+
+def add_stage_arguments(p) -> None:
+    """The flags that switch the tracking solve's stages off (solve and evaluate-real share them)."""
+    p.add_argument("--no-track", action="store_true",
+                   help="fit the network's landmarks frame by frame (no labeling of the raw points)")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="keep the layout as given (no subject calibration after the first labeling)")
+
+
+def stage_options(args) -> dict:
+    return {"track": not getattr(args, "no_track", False), "calibrate": not getattr(args, "no_calibrate", False)}
 
 
 def open_landmark_model(path=None):
@@ -687,7 +785,7 @@ def run_solve_command(args) -> int:
             return 2
     take = read_take(args.input)
     options = SolveOptions(method=args.method, use=args.use, prior=args.prior, window=args.window,
-                           smooth_weight=args.smooth, interruptible=True)
+                           smooth_weight=args.smooth, interruptible=True, **stage_options(args))
     progress = _Progress(args.quiet)
     try:
         result = solve_take(take, model, args.body, args.layout, args.frames, options, progress=progress)
@@ -697,6 +795,14 @@ def run_solve_command(args) -> int:
     result.save(output)
     print(format_report(result.report))
     print(f"wrote {output}")
+    if result.calibrated_layout is not None:
+        layout_path = Path(args.save_layout) if args.save_layout else output.with_name(output.stem + "_layout.json")
+        result.calibrated_layout.save(layout_path)
+        print(f"wrote {layout_path} (this subject's marker placement: pass it with --layout for their next take)")
+    if args.labeled_out:
+        from .io.labeled import write_labeled_take
+        written = write_labeled_take(args.labeled_out, result)
+        print("wrote " + ", ".join(str(w) for w in written) + " (solved labels; gap-filled samples flagged)")
     if args.json:
         Path(args.json).write_text(json.dumps(result.report, indent=1) + "\n")
         print(f"wrote {args.json}")

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .linsolve import solve_spd
 from ..layouts.landmarks import LayoutLandmarks
 from ..rotations import matrix_to_axis_angle
 from .jacobians import LandmarkJacobian, update_local_rotations
@@ -136,7 +137,7 @@ def fit_poses(landmarks: LayoutLandmarks, targets: np.ndarray, betas=None, rot_l
             gradient[:, block] += np.einsum("bji,bj->bi", pj, prior * angles[:, j - 1])
         diag = np.einsum("bii->bi", hessian)
         damped = hessian + (damping[rows, None] * (diag + 1e-9))[..., None] * eye
-        step = -np.linalg.solve(damped, gradient[..., None])[..., 0]
+        step = -solve_spd(damped, gradient)
         omega = step[:, :3 * num_joints].reshape(count, num_joints, 3)
         new_rot = update_local_rotations(body, rot_local[rows], result.body.rotations, omega)
         new_trans = trans[rows] + step[:, 3 * num_joints:]

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import optimize, sparse
 
+from .linsolve import solve_spd
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from .fast_landmarks import FastLandmarks, as_fast
 from .frame_lm import rigid_align
@@ -272,11 +273,11 @@ class BodyFitter:
                 c = hessian[:, size:, size:].sum(0) + lam * np.eye(nb)
                 c = c + damping * np.diag(np.diag(c))
                 ga, gb = gradient[:, :size], gradient[:, size:].sum(0) + lam * state.betas[0]
-                solved = np.linalg.solve(a, np.concatenate([ga[..., None], b], axis=-1))  # A^-1 [a | B]
+                solved = solve_spd(a, np.concatenate([ga[..., None], b], axis=-1))  # A^-1 [a | B]
                 a_inv_g, a_inv_b = solved[..., 0], solved[..., 1:]
                 schur = c - np.einsum("bps,bpt->st", b, a_inv_b)
                 rhs = -gb + np.einsum("bps,bp->s", b, a_inv_g)
-                d_beta = np.linalg.solve(schur, rhs)
+                d_beta = solve_spd(schur, rhs)
                 d_frames = -(a_inv_g + np.einsum("bps,s->bp", a_inv_b, d_beta))
                 step = np.concatenate([d_frames, np.broadcast_to(d_beta, (batch, nb))], axis=1)
                 rot, trans, betas = problem._apply(rows, state, ev, step, {"pose", "trans", "shape"})
@@ -569,7 +570,7 @@ class _Problem:
             hessian, gradient = self.system(rows, state, ev, free)
             diag = np.einsum("bii->bi", hessian)
             damped = hessian + (damping[rows, None] * (diag + 1e-9))[..., None] * np.eye(hessian.shape[-1])
-            step_free = -np.linalg.solve(damped, gradient[..., None])[..., 0]
+            step_free = -solve_spd(damped, gradient)
             step = np.zeros((len(rows), 3 * self.f.body.num_joints + 3 + self.f.num_betas))
             step[:, self._columns(free)] = step_free
             rot, trans, betas = self._apply(rows, state, ev, step, free)

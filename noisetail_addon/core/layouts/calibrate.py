@@ -18,6 +18,7 @@ import numpy as np
 
 from ..body.model import BodyModel, vertex_normals
 from ..fit.frame_lm import PoseFitOptions, fit_poses
+from ..fit.linsolve import solve_spd
 from ..fit.fast_landmarks import FastLandmarks
 from ..io.take import MarkerTake
 from .landmarks import LayoutLandmarks
@@ -156,7 +157,7 @@ class _Calibrator:
             jac = (shape_jacobian(result, self.betas) * self.weights[..., None, None]).reshape(-1, self.body.num_betas)
             hessian = jac.T @ jac + reg ** 2 * np.eye(self.body.num_betas)
             gradient = jac.T @ residual + reg ** 2 * self.betas
-            self.betas = self.betas - np.linalg.solve(hessian, gradient)
+            self.betas = self.betas - solve_spd(hessian, gradient)
 
     def errors(self) -> np.ndarray:
         pred = self.landmarks()(self.betas, self.rot, self.trans)

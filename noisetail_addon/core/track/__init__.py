@@ -4,5 +4,5 @@ prediction that feeds it, offline (lanes, both directions, repair passes) and ca
 from .associate import UNASSIGNED, Association, associate, point_labels  # noqa: F401
 from .tracker import (  # noqa: F401
     TRACK_BACKWARD, TRACK_FORWARD, TRACK_LABELS, TRACK_LOST, TRACK_REACQUIRED, TRACK_SEED, TRACK_STATES,
-    TRACK_UNUSABLE, TrackOptions, Tracker, TrackResult, track_take,
+    TRACK_UNUSABLE, CausalFrame, CausalTracker, TrackOptions, Tracker, TrackResult, TrackState, track_take,
 )

@@ -26,6 +26,7 @@ markers is not held to them) and its assigned markers' median fit residual is be
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -67,7 +68,10 @@ class TrackOptions:
     # body stays), so between two passes the one with fewer wrong labels scores higher.
     explained_radius: float = 0.03
     # Fit iterations per tracked frame (warm-started from the previous frame) and at a seed.
-    track_stage1: int = 1
+    # Warm from the previous frame, one noise-aware step (pose, translation and sigma together) is
+    # both cheaper and closer than a fixed-sigma step before it (measured: 4.7 vs 11.2 ms per
+    # frame at batch 1 on a busy machine, 8.7 vs 10.4 mm median residual on the example take).
+    track_stage1: int = 0
     track_stage2: int = 1
     seed_stage1: int = 40
     seed_stage2: int = 15
@@ -136,6 +140,11 @@ class _Frames:
             getattr(self, name)[rows] = getattr(other, name)[rows]
 
 
+def _stages(options) -> tuple[int, ...]:
+    """The fit stages that have iterations to run."""
+    return tuple(stage for stage, n in ((1, options.stage1_iterations), (2, options.stage2_iterations)) if n > 0)
+
+
 def _median_assigned_residual(residuals: np.ndarray, assigned: np.ndarray) -> np.ndarray:
     values = np.where(assigned, residuals, np.nan)
     out = np.full(len(values), np.inf)
@@ -188,8 +197,11 @@ class Tracker:
             sl = slice(start, start + chunk)
             rows = idx[sl]
             targets = self.targets_from(points[sl], frames.assign[rows])
-            fit = self.fitter.fit(targets, betas=betas, init=None if init is None else (init[0][sl], init[1][sl]),
-                                  options=options, sigma_seed=None if sigma_seed is None else sigma_seed[sl])
+            with warnings.catch_warnings():  # a frame with no assigned marker: NaN medians, kept as lost
+                warnings.simplefilter("ignore", RuntimeWarning)
+                fit = self.fitter.fit(targets, betas=betas, init=None if init is None else (init[0][sl], init[1][sl]),
+                                      options=options, sigma_seed=None if sigma_seed is None else sigma_seed[sl],
+                                      stages=_stages(options))
             frames.rot[rows], frames.trans[rows], frames.sigma[rows] = fit.rot_local, fit.trans, fit.sigma
             frames.body[rows] = self.body_markers(betas, fit.rot_local, fit.trans)
             assigned = frames.assign[rows] >= 0
@@ -225,21 +237,46 @@ class Tracker:
         return (self.score(frames, idx) >= o.hold_fraction * typical) & (frames.residual[idx] <= o.hold_residual)
 
     def seed_frames(self, points, network_targets, network_sigma, betas, frames: _Frames, idx):
-        """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds."""
+        """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds,
+        from two starting hypotheses per frame: the network's body and that body turned half
+        a turn about its own vertical axis. A marker cloud is nearly front/back symmetric and the
+        network sometimes faces the body the wrong way; a turned body then labels every marker
+        as its mirror partner and still explains the cloud, so both are tried and the one that
+        explains more of the recorded points is kept."""
         chunk = self.options.chunk
-        gates = np.full((len(idx), self.num_markers), self.options.gate_body)
-        for start in range(0, len(idx), chunk):
+        count = len(idx)
+        hypotheses = _Frames(2 * count, self.num_markers, self.num_landmarks, frames.rot.shape[1], frames.state[idx[0]]
+                             if count else TRACK_SEED)
+        hypotheses.state[:count] = frames.state[idx]
+        hypotheses.state[count:] = frames.state[idx]
+        rows_all = np.arange(2 * count)
+        gates = np.full((2 * count, self.num_markers), self.options.gate_body)
+        for start in range(0, count, chunk):
             sl = slice(start, start + chunk)
-            rows = idx[sl]
             fit = self.fitter.fit(network_targets[sl], betas=betas, options=self.seed_fit,
                                   sigma_seed=None if network_sigma is None else network_sigma[sl])
-            frames.rot[rows], frames.trans[rows], frames.sigma[rows] = fit.rot_local, fit.trans, fit.sigma
-            frames.body[rows] = self.body_markers(betas, fit.rot_local, fit.trans)
-            gates[sl] = [self.body_gate(s) for s in fit.sigma]
+            turned = fit.rot_local.copy()
+            turned[:, 0] = _half_turn_about(fit.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ fit.rot_local[:, 0]
+            for offset, rot in ((0, fit.rot_local), (count, turned)):
+                rows = np.arange(start, min(start + chunk, count)) + offset
+                hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, fit.trans, fit.sigma
+                hypotheses.body[rows] = self.body_markers(betas, rot, fit.trans)
+                gates[rows] = [self.body_gate(s_) for s_ in fit.sigma]
+        both_points = np.concatenate([points, points])
         for _ in range(self.options.seed_rounds):
-            self.associate_batch(frames.body[idx], gates, points, frames, idx)
-            self.fit_assigned(points, frames, idx, betas, (frames.rot[idx], frames.trans[idx]), self.refit)
-            gates = np.stack([self.body_gate(s) for s in frames.sigma[idx]])
+            self.associate_batch(hypotheses.body, gates, both_points, hypotheses, rows_all)
+            self.fit_assigned(both_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), self.refit)
+            gates = np.stack([self.body_gate(s_) for s_ in hypotheses.sigma])
+        score = self.score(hypotheses) - np.clip(hypotheses.residual, 0, 1)
+        pick = np.where(score[count:] > score[:count], np.arange(count) + count, np.arange(count))
+        for name in _FIELDS:
+            getattr(frames, name)[idx] = getattr(hypotheses, name)[pick]
+
+
+def _half_turn_about(axis: np.ndarray) -> np.ndarray:
+    """(B, 3) unit axes -> (B, 3, 3) rotations by pi about them: 2 a a^T - I."""
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    return 2.0 * axis[:, :, None] * axis[:, None, :] - np.eye(3)
 
 
 def _lane_bounds(usable: np.ndarray, fps: float, options: TrackOptions) -> list[tuple[int, int]]:
@@ -359,60 +396,94 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
 
 
+@dataclass
+class TrackState:
+    """What a track carries from frame to frame (B tracks)."""
+
+    observed: np.ndarray  # (B, M, 3) the last frame's assigned observed markers, NaN unassigned
+    observed_before: np.ndarray  # (B, M, 3) the frame before that's
+    body: np.ndarray  # (B, M, 3) the last frame's fitted body markers
+    body_before: np.ndarray  # (B, M, 3)
+    offset: np.ndarray  # (B, M, 3) each marker's last seen observed-minus-body offset
+    rot: np.ndarray  # (B, J, 3, 3)
+    trans: np.ndarray  # (B, 3)
+    sigma: np.ndarray  # (B, L)
+
+    def take(self, rows) -> "TrackState":
+        return TrackState(*(getattr(self, f)[rows] for f in TrackState.__dataclass_fields__))
+
+    def advance(self, rows, observed_now: np.ndarray, frames: "_Frames", frame_rows) -> None:
+        """Rows ``rows`` moved on to ``frames``' rows ``frame_rows`` (their result is there)."""
+        seen = np.isfinite(observed_now).all(-1)
+        body_now = frames.body[frame_rows]
+        self.offset[rows] = np.where(seen[..., None], observed_now - body_now, self.offset[rows])
+        self.observed_before[rows], self.observed[rows] = self.observed[rows], observed_now
+        self.body_before[rows], self.body[rows] = self.body[rows], body_now
+        self.rot[rows], self.trans[rows], self.sigma[rows] = frames.rot[frame_rows], frames.trans[frame_rows], \
+            frames.sigma[frame_rows]
+
+
+def start_state(points, frames: "_Frames", rows) -> TrackState:
+    """Tracks starting from ``frames``' rows (solved frames, e.g. seeds) with their points."""
+    observed = np.stack([_observed(points[k], frames.assign[r]) for k, r in enumerate(rows)]) if len(rows) else \
+        np.zeros((0, frames.assign.shape[1], 3))
+    nan = np.full_like(observed, np.nan)
+    return TrackState(observed, nan.copy(), frames.body[rows].copy(), nan.copy(), observed - frames.body[rows],
+                      frames.rot[rows].copy(), frames.trans[rows].copy(), frames.sigma[rows].copy())
+
+
+def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, typical, run_network, names) -> "_Frames":
+    """One frame for each of B tracks: predict -> associate -> fit -> (re-acquire where lost).
+    ``points_now`` (B, N, 3); ``run_network(rows) -> (targets, sigma)`` for rows of this batch.
+    Returns the B frames' results."""
+    num_markers = tracker.num_markers
+    batch = len(points_now)
+    predicted, gates = tracker.predict(state.observed, state.observed_before, state.body, state.body_before,
+                                       state.offset)
+    sigma_gates = np.stack([tracker.body_gate(s) for s in state.sigma])
+    gates = np.where(gates > tracker.options.gate_tracked, np.maximum(gates, sigma_gates), gates)
+    out = _Frames(batch, num_markers, tracker.num_landmarks, state.rot.shape[1])
+    out.state = np.asarray(names, dtype=object).copy()
+    local = np.arange(batch)
+    tracker.associate_batch(predicted, gates, points_now, out, local)
+    tracker.fit_assigned(points_now, out, local, betas, (state.rot, state.trans), tracker.track_fit)
+    lost = np.flatnonzero(~tracker.holds(out, local, typical))
+    if len(lost) and run_network is not None:  # re-acquire: the network, then seed-style association
+        targets, sigma = run_network(lost)
+        retry = _Frames(len(lost), num_markers, tracker.num_landmarks, state.rot.shape[1], TRACK_REACQUIRED)
+        tracker.seed_frames(points_now[lost], targets, sigma, betas, retry, np.arange(len(lost)))
+        better = tracker.score(retry) > tracker.score(out, lost)
+        if better.any():
+            out.copy_rows(_subset_into(retry, batch, lost), lost[better])
+    return out
+
+
 def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typical, run_network, progress, cancel,
                 total: int, keep_better: bool = False):
     """Step every track one frame at a time, all tracks together. A track: (start frame, the
     frames it visits in order, state name). ``keep_better``: a frame already labeled keeps its
-    old result unless the new one assigns more markers (a repair pass)."""
-    num_markers = tracker.num_markers
-    nan3 = np.full((len(tracks), num_markers, 3), np.nan)
-    prev = np.array([t[0] for t in tracks], dtype=np.int64)
-    prev2 = np.full(len(tracks), -1, dtype=np.int64)
-    offset = np.full((len(tracks), num_markers, 3), np.nan)
-    for k, p in enumerate(prev):
-        offset[k] = _observed(points[p], frames.assign[p]) - frames.body[p]
+    old result unless the new one explains more markers (another pass over it)."""
+    starts = np.array([t[0] for t in tracks], dtype=np.int64)
+    state = start_state(points[starts], frames, starts)
     steps = max((len(t[1]) for t in tracks), default=0)
-    done_count = int(frames.done.sum())
+    done_count = 0
     for step in range(steps):
         active = np.array([k for k, t in enumerate(tracks) if step < len(t[1])], dtype=np.int64)
         idx = np.array([tracks[k][1][step] for k in active], dtype=np.int64)
-        p, p2 = prev[active], prev2[active]
-        observed_prev = np.stack([_observed(points[f], frames.assign[f]) for f in p])
-        has2 = (p2 >= 0)[:, None, None]
-        observed_prev2 = np.where(has2, np.stack([_observed(points[max(f, 0)], frames.assign[max(f, 0)]) for f in p2]),
-                                  nan3[:len(active)])
-        body_prev2 = np.where(has2, frames.body[np.maximum(p2, 0)], nan3[:len(active)])
-        predicted, gates = tracker.predict(observed_prev, observed_prev2, frames.body[p], body_prev2, offset[active])
-        sigma_gates = np.stack([tracker.body_gate(s) for s in frames.sigma[p]])
-        gates = np.where(gates > tracker.options.gate_tracked, np.maximum(gates, sigma_gates), gates)
-        name = np.array([tracks[k][2] for k in active], dtype=object)
-        scratch = _Frames(len(idx), num_markers, tracker.num_landmarks, frames.rot.shape[1])
-        scratch.state = name.copy()
+        names = [tracks[k][2] for k in active]
+        out = _step(tracker, points[idx], state.take(active), betas, typical,
+                    lambda rows: run_network(idx[rows]), names)
         local = np.arange(len(idx))
-        tracker.associate_batch(predicted, gates, points[idx], scratch, local)
-        tracker.fit_assigned(points[idx], scratch, local, betas, (frames.rot[p], frames.trans[p]), tracker.track_fit)
-        holds = tracker.holds(scratch, local, typical)
-        lost = np.flatnonzero(~holds)
-        if len(lost):  # re-acquire: the network on these frames, then seed-style association
-            targets, sigma = run_network(idx[lost])
-            retry = _Frames(len(lost), num_markers, tracker.num_landmarks, frames.rot.shape[1])
-            retry.state[:] = TRACK_REACQUIRED
-            tracker.seed_frames(points[idx[lost]], targets, sigma, betas, retry, np.arange(len(lost)))
-            better = tracker.score(retry) > tracker.score(scratch, lost)
-            if better.any():
-                scratch.copy_rows(_subset_into(retry, len(idx), lost), lost[better])
         write = np.ones(len(idx), dtype=bool)
         if keep_better:
-            old, new = tracker.score(frames, idx), tracker.score(scratch)
-            write = ~frames.done[idx] | (new > old) | ((new == old) & (scratch.residual < frames.residual[idx]))
+            old, new = tracker.score(frames, idx), tracker.score(out)
+            write = ~frames.done[idx] | (new > old) | ((new == old) & (out.residual < frames.residual[idx]))
         rows = local[write]
-        for name_ in _FIELDS:
-            getattr(frames, name_)[idx[rows]] = getattr(scratch, name_)[rows]
-        # advance: offsets of markers seen now
-        obs_now = np.stack([_observed(points[f], frames.assign[f]) for f in idx])
-        seen = np.isfinite(obs_now).all(-1)
-        offset[active] = np.where(seen[..., None], obs_now - frames.body[idx], offset[active])
-        prev2[active], prev[active] = p, idx
+        for name in _FIELDS:
+            getattr(frames, name)[idx[rows]] = getattr(out, name)[rows]
+        # Each track goes on from the frame's kept result (the other pass's, where that was better).
+        observed_now = np.stack([_observed(points[f], frames.assign[f]) for f in idx])
+        state.advance(active, observed_now, frames, idx)
         if progress is not None and total:
             done_count += len(idx)
             progress(min(done_count, total), total)
@@ -440,3 +511,80 @@ def _result(frames: _Frames, betas, typical, network_frames, timings, radius: fl
     return TrackResult(frames.assign, frames.conf, frames.dist, frames.rot, frames.trans, frames.sigma,
                        frames.residual, holds, frames.score(radius), frames.state.astype(str), np.asarray(betas, dtype=np.float64),
                        int(typical), int(network_frames), timings)
+
+
+@dataclass
+class CausalFrame:
+    """One live frame's labeling and body."""
+
+    point_of_marker: np.ndarray  # (M,) index into the frame's points, -1 unassigned
+    confidence: np.ndarray  # (M,)
+    rot: np.ndarray  # (J, 3, 3)
+    trans: np.ndarray  # (3,)
+    sigma: np.ndarray  # (L,)
+    body_markers: np.ndarray  # (M, 3) the fitted body's markers (gap fill for unassigned ones)
+    state: str  # TRACK_SEED (acquired by the network), TRACK_FORWARD, TRACK_REACQUIRED, TRACK_LOST
+    holds: bool
+
+
+class CausalTracker:
+    """The tracking step, forward only and one frame at a time: the live path's labeler.
+
+        tracker = CausalTracker(Tracker(fitter), betas, network=lambda pts: (targets, sigma))
+        frame = tracker.step(points)          # (N, 3) observed points, NaN rows ignored
+
+    The first frame, and any frame after tracking lost hold, is acquired through ``network``
+    (one frame's cloud -> landmark targets (1, L, 3) and sigma (1, L) or None); the others are
+    predicted from the frames before them. ``typical``: the number of markers a frame of this
+    subject explains (held frames' median, learned as it runs when not given)."""
+
+    def __init__(self, tracker: Tracker, betas, network=None, typical: int | None = None):
+        self.tracker, self.network = tracker, network
+        self.betas = np.asarray(betas, dtype=np.float64)
+        self.fixed_typical = typical
+        self.state: TrackState | None = None
+        self.scores: list[int] = []
+
+    @property
+    def typical(self) -> int:
+        if self.fixed_typical is not None:
+            return self.fixed_typical
+        if not self.scores:
+            return 1
+        return max(1, int(np.median(self.scores[-600:])))
+
+    def reset(self) -> None:
+        self.state = None
+
+    def _acquire(self, points: np.ndarray) -> "_Frames":
+        tracker = self.tracker
+        out = _Frames(1, tracker.num_markers, tracker.num_landmarks, tracker.fitter.body.num_joints, TRACK_SEED)
+        if self.network is None:
+            return out
+        targets, sigma = self.network(points)
+        tracker.seed_frames(points[None], targets, sigma, self.betas, out, np.arange(1))
+        return out
+
+    def step(self, points) -> CausalFrame:
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        tracker = self.tracker
+        if self.state is None:
+            out = self._acquire(points)
+        else:
+            network = None if self.network is None else (lambda rows: self.network(points))
+            out = _step(tracker, points[None], self.state, self.betas, self.typical, network, [TRACK_FORWARD])
+        score = int(tracker.score(out)[0])
+        holds = bool(tracker.holds(out, np.arange(1), self.typical)[0]) if out.done[0] else False
+        if holds:
+            self.scores.append(score)
+        if not out.done[0]:
+            self.state = None
+        elif self.state is None:
+            self.state = start_state(points[None], out, np.arange(1))
+        else:
+            self.state.advance(np.arange(1), _observed(points, out.assign[0])[None], out, np.arange(1))
+        state = str(out.state[0]) if out.done[0] else TRACK_UNUSABLE
+        if out.done[0] and not holds and state != TRACK_SEED:
+            state = TRACK_LOST
+        return CausalFrame(out.assign[0].copy(), out.conf[0].copy(), out.rot[0].copy(), out.trans[0].copy(),
+                           out.sigma[0].copy(), out.body[0].copy(), state, holds)
