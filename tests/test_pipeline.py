@@ -104,7 +104,9 @@ def test_model_mode_uses_predictions_and_seeds_sigma(scene):
                                    sigma_rms=np.full((len(index), 65), 0.004))
 
     unlabeled = MarkerTake(points=scene.take.points, fps=60.0, valid=scene.take.valid, labels=None)
-    result = solve_take(unlabeled, FakeModel(), scene.body, None, frames="0:40", options=SolveOptions(**FAST))
+    # The network-only solve (the tracking solve's --no-track): the model's landmarks are fitted.
+    result = solve_take(unlabeled, FakeModel(), scene.body, None, frames="0:40",
+                        options=SolveOptions(**FAST, track=False))
     assert result.report["mode"] == "model" and result.confidences is not None
     assert result.solved.sum() == 39  # frame 7 is invalid; frame 5 has every landmark from the model
     with pytest.raises(SolveError, match="landmark model"):
@@ -135,7 +137,12 @@ def test_cli_solves_raw_clouds_with_the_shipped_model(tmp_path):
     rc = _cli(["solve", str(EXAMPLE_C3D), "--frames", "0:8", "-o", str(out), "--json", str(report), "--quiet"])
     assert rc == 0
     data = json.loads(report.read_text())
-    assert data["mode"] == "model" and data["frames_solved"] == 8
+    # 8 frames are too few to calibrate a subject (the tracking solve then keeps the layout).
+    assert data["mode"] == "tracked" and data["frames_solved"] == 8
+    assert data["tracking"]["frames_holding"] == 8
+    rc = _cli(["solve", str(EXAMPLE_C3D), "--frames", "0:8", "-o", str(out), "--json", str(report), "--quiet",
+               "--no-track"])
+    assert rc == 0 and json.loads(report.read_text())["mode"] == "model"
 
 
 def test_solve_labeled_first_frames_of_01_01(c3d_01_01, tmp_path, capsys):
