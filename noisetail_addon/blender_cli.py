@@ -46,6 +46,8 @@ def _add_solve_options(parser: argparse.ArgumentParser) -> None:
                         help="fitting method (default: noise_aware)")
     parser.add_argument("--smooth", type=float, default=0.0, help="temporal smoothness weight (0: off)")
     parser.add_argument("--no-shape", action="store_true", help="do not fit the body shape (mean shape)")
+    from .core.pipeline import add_stage_arguments
+    add_stage_arguments(parser)
     parser.add_argument("--compress", action="store_true", help="write compressed .blend files")
     parser.add_argument("--synthetic-motion", action="store_true",
                         help="testing aid: bake a synthetic random-walk motion instead of solving")
@@ -104,7 +106,8 @@ def solve_one(take_path: Path, blend_path: Path, args, npz_path: Path | None = N
         if take_path.suffix.lower() == ".csv":  # only CSV has no frame rate of its own
             overrides["fps"] = args.fps or 120.0
         take = read_take(take_path, **overrides)
-        options = {"method": args.method, "smooth_weight": args.smooth}
+        from .core.pipeline import stage_options
+        options = {"method": args.method, "smooth_weight": args.smooth, **stage_options(args)}
         if args.no_shape:
             options["betas"] = [0.0]
         request = SolveRequest(take=take, body_path=args.body, model_path=args.model, frames=args.frames,
@@ -130,6 +133,11 @@ def solve_one(take_path: Path, blend_path: Path, args, npz_path: Path | None = N
                               report={**motion.report, "summary": summary})
         row.update(summary)
         row.update({"status": "ok", "blend": written["path"], "blend_seconds": written["seconds"]})
+        calibrated = getattr(job.result, "calibrated_layout", None)
+        if calibrated is not None:  # the subject's placement, for their next take (--layout)
+            layout_path = Path(written["path"]).with_name(Path(written["path"]).stem + "_layout.json")
+            calibrated.save(layout_path)
+            row["layout"] = str(layout_path)
         if npz_path is not None:
             from .core.export_amass import write_amass_npz
 

@@ -157,10 +157,31 @@ def build_parser() -> argparse.ArgumentParser:
     from .core.evaluate_real import add_evaluate_real_parser
     from .core.pipeline import add_solve_parser
 
-    add_solve_parser(commands)
+    add_solve_parser(commands).set_defaults(run=_solve)
     add_evaluate_real_parser(commands)
     add_bench_parser(commands)
     return parser
+
+
+def _solve(args) -> int:
+    """``solve``: the core command, then ``--blend`` through the Blender layer (when bpy is here)."""
+    from .core.pipeline import run_solve_command
+
+    status = run_solve_command(args)
+    if not args.blend or getattr(args, "solved", None) is None:
+        return status
+    result, take = args.solved
+    try:
+        from .blender import headless
+    except ImportError as exc:
+        print(f"note: Blender output is not available here ({exc}); install the 'blender' extra "
+              f"(pip install -e \".[blender]\") or import the .npz result in Blender with the NoiseTail add-on. "
+              f"{args.blend} was not written.", file=sys.stderr)
+        return status
+    headless.write_blend(result, args.blend, take=take, body=args.body, layout_name=result.layout_name,
+                         report=result.report)
+    print(f"wrote {args.blend}")
+    return status
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -187,7 +187,8 @@ def build_request(context) -> SolveRequest:
 def solve_options(settings) -> dict:
     """``core.pipeline.SolveOptions`` fields from the panel's fit options."""
     options = {"method": "noise_aware" if settings.noise_aware else "plain",
-               "smooth_weight": float(settings.smoothing)}
+               "smooth_weight": float(settings.smoothing), "track": bool(settings.track_labels),
+               "calibrate": bool(settings.calibrate_subject)}
     if not settings.fit_shape:
         options["betas"] = [0.0]  # the mean shape (missing coefficients are zero)
     return options

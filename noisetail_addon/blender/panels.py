@@ -95,6 +95,11 @@ class NOISETAIL_PT_solve(_NoiseTailPanel, bpy.types.Panel):
         if settings.layout == "CUSTOM":
             col.prop(settings, "layout_path")
         col.prop(settings, "fit_shape")
+        if settings.landmark_source != "LABELS":
+            col.prop(settings, "track_labels")
+            sub = col.column()
+            sub.enabled = settings.track_labels
+            sub.prop(settings, "calibrate_subject")
         col.prop(settings, "noise_aware")
         col.prop(settings, "smoothing")
         col.prop(settings, "replace_result")

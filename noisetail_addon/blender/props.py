@@ -104,6 +104,13 @@ class NoiseTailSceneSettings(bpy.types.PropertyGroup):
                ("MODEL", "Landmark model", "Raw, unlabeled clouds through the landmark model"),
                ("LABELS", "Take's labels", "A labeled take's own markers, matched to the layout by label")))
     fit_shape: bpy.props.BoolProperty(name="Fit shape", default=True, description="Estimate the body shape from the take")
+    track_labels: bpy.props.BoolProperty(
+        name="Track labels", default=True,
+        description="Label the raw points by tracking the body through the take and fit the recorded points "
+                    "(off: fit the landmark network's output frame by frame)")
+    calibrate_subject: bpy.props.BoolProperty(
+        name="Calibrate subject", default=True,
+        description="After a first labeling, fit this subject's marker placement and shape, then label again")
     noise_aware: bpy.props.BoolProperty(name="Noise-aware", default=True,
                                         description="Weight landmarks by their predicted uncertainty")
     smoothing: bpy.props.FloatProperty(name="Smoothing", default=0.0, min=0.0, max=10.0,

@@ -714,7 +714,7 @@ def add_solve_parser(subcommands):
     p = subcommands.add_parser("solve", help="solve a recording onto the body (landmarks -> noise-aware fit)")
     p.add_argument("input", help="recording (.c3d/.trc/.csv/.npz)")
     p.add_argument("-o", "--output", default=None, help="result .npz (default: INPUT stem + _solved.npz)")
-    p.add_argument("--blend", default=None, help="also write a .blend (needs Blender's bpy)")
+    p.add_argument("--blend", default=None, help="also write a .blend (needs Blender's bpy: the 'blender' extra)")
     p.add_argument("--model", default=None, help="landmark model .onnx (default: the shipped model)")
     p.add_argument("--labeled", action="store_true", help="use the take's own labeled markers (no network)")
     p.add_argument("--body", default=None, help="body file or shipped name (default: anny24)")
@@ -817,14 +817,7 @@ def run_solve_command(args) -> int:
     if args.preview:
         frames = write_preview(result, args.preview, body=args.body)
         print(f"wrote {args.preview} (frames {', '.join(str(int(result.frames[f])) for f in frames)})")
-    if args.blend:
-        try:
-            from ..blender import headless
-        except ImportError as exc:
-            print(f"note: Blender output is not available here ({exc}); the .npz result can be imported in "
-                  f"Blender with the NoiseTail add-on. {args.blend} was not written.", file=sys.stderr)
-        else:
-            headless.write_blend(result, args.blend, take=take, body=args.body, layout_name=result.layout_name,
-                                 report=result.report)
-            print(f"wrote {args.blend}")
+    # ``--blend`` is written by the command line's own solve wrapper (noisetail_addon.cli): core
+    # never imports the Blender layer. It finds what it needs here.
+    args.solved = (result, take)
     return 130 if result.report.get("interrupted") else 0
