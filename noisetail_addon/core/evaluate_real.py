@@ -126,12 +126,18 @@ def labeling_metrics(predicted: np.ndarray, truth: np.ndarray, frames: np.ndarra
             "wrong_marker": int((is_marker & assigned & ~correct).sum())}
 
 
+def per_frame_rmse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(F,) RMSE (mm) over each frame's scored markers, NaN where none is scored."""
+    err = np.where(mask, np.linalg.norm(np.nan_to_num(pred - truth), axis=-1) * 1e3, np.nan)
+    squared = np.where(mask, err, 0.0) ** 2
+    count = mask.sum(1)
+    return np.where(count > 0, np.sqrt(squared.sum(1) / np.maximum(count, 1)), np.nan)
+
+
 def frame_error_shares(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, thresholds_mm=(30, 50, 100)) -> dict:
     """Share of frames whose RMSE over the scored markers is above each threshold (percent)."""
-    err = np.where(mask, np.linalg.norm(np.nan_to_num(pred - truth), axis=-1) * 1e3, np.nan)
     counted = mask.any(1)
-    with np.errstate(invalid="ignore"):
-        rmse = np.sqrt(np.nanmean(np.where(mask, err, np.nan) ** 2, axis=1))
+    rmse = per_frame_rmse(pred, truth, mask)
     out = {"frames": int(counted.sum())}
     for t in thresholds_mm:
         out[f"frames_over_{t}mm_pct"] = float((rmse[counted] > t).mean() * 100) if counted.any() else None
@@ -205,6 +211,9 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
     if occluded.any():
         report["hidden_by_corruption"] = marker_metrics(pred, truth, recorded & occluded & solved, labels)
     report["frame_errors"] = frame_error_shares(pred, truth, recorded & solved)
+    report["fps"] = float(take.fps)
+    report["per_frame_rmse_mm"] = [None if not np.isfinite(v) else round(float(v), 2)
+                                   for v in per_frame_rmse(pred, truth, recorded & solved)]
     if not labeled and result.point_labels is not None:
         report["labeling"] = labeling_metrics(result.point_labels, point_truth)
         if result.frame_track is not None:

@@ -87,6 +87,9 @@ class SolveOptions:
     # labeling with another subject's placement is right for most markers; the calibration on
     # its confident frames moves the rest toward where this subject wears them.
     calibration_passes: int = 2
+    # Fit the network's joint landmarks too, beside the recorded markers (the network then runs on
+    # every frame). Off: measured on CMU 01_01 it does not help once markers are labeled (README).
+    network_joints: bool = False
 
     def fit_options(self) -> FitOptions:
         return FitOptions(method=self.method, use=self.use, solver=self.solver, sigma_init=self.sigma_init,
@@ -319,6 +322,13 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
                                                                progress, cancel)
         labeled = tracked.labeled_points(points)
         targets = np.concatenate([labeled, np.full((take.num_frames, len(layout.joints), 3), np.nan)], axis=1)
+        if opts.network_joints:
+            t_net = time.perf_counter()
+            network_targets, seed, _ = model_landmarks(model, points, valid, opts.inference_batch, layout)
+            targets[:, layout.num_markers:] = network_targets[:, layout.num_markers:]
+            if seed is not None:  # recorded markers start at the fit's own sigma; joints at the network's
+                seed[:, :layout.num_markers] = opts.sigma_init
+            timings["track_network_s"] = timings.get("track_network_s", 0.0) + time.perf_counter() - t_net
         if calibration is not None:
             mode = "tracked+calibrated"
     else:
@@ -372,7 +382,7 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
     return result
 
 
-def live_tracker(model, body=None, layout=None, betas=None, options=None):
+def live_tracker(model, body=None, layout=None, betas=None, options=None, fps: float = 120.0):
     """A ``core.track.CausalTracker`` for live frames: the tracking solve's step, forward only.
 
         tracker = live_tracker(open_landmark_model())      # free body, the model's layout
@@ -394,7 +404,7 @@ def live_tracker(model, body=None, layout=None, betas=None, options=None):
         return targets, sigma
 
     betas = np.zeros(body.num_betas) if betas is None else np.asarray(betas, dtype=np.float64)
-    return CausalTracker(Tracker(fitter, TrackOptions()), betas, network=network)
+    return CausalTracker(Tracker(fitter, TrackOptions()), betas, network=network, fps=fps)
 
 
 def _make_fitter(body: BodyModel, layout: Layout, opts: "SolveOptions") -> BodyFitter:

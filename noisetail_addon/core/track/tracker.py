@@ -63,6 +63,9 @@ class TrackOptions:
     seed_rounds: int = 3  # associate -> refit rounds at a seed
     hold_fraction: float = 0.8
     hold_residual: float = 0.03
+    # A track that lost hold asks the network again at most once per this many seconds (the
+    # network and a cold fit cost tens of frames' tracking; between tries, tracking goes on).
+    reacquire_interval_s: float = 0.1
     # A frame's score is its number of assigned markers the fitted body explains within this
     # radius: a mislabeled point is far from the body fitted to the others (its sigma grows, the
     # body stays), so between two passes the one with fewer wrong labels scores higher.
@@ -109,7 +112,8 @@ class TrackResult:
         return np.where((self.point_of_marker >= 0)[..., None], out, np.nan)
 
 
-_FIELDS = ("assign", "conf", "dist", "rot", "trans", "sigma", "body", "residual", "marker_residual", "done", "state")
+_FIELDS = ("assign", "conf", "dist", "rot", "trans", "sigma", "body", "residual", "marker_residual", "visible", "done",
+           "state")
 
 
 class _Frames:
@@ -125,6 +129,7 @@ class _Frames:
         self.body = np.full((num_frames, num_markers, 3), np.nan)  # the fitted body's markers
         self.residual = np.full(num_frames, np.inf)
         self.marker_residual = np.full((num_frames, num_markers), np.nan)
+        self.visible = np.zeros(num_frames, dtype=np.int64)  # observed points in the frame
         self.done = np.zeros(num_frames, dtype=bool)
         self.state = np.full(num_frames, state, dtype=object)
 
@@ -186,6 +191,7 @@ class Tracker:
         return np.clip(o.gate_sigmas * s, o.gate_body, o.gate_body_max)
 
     def associate_batch(self, predicted, gates, points, frames: _Frames, idx):
+        frames.visible[idx] = np.isfinite(points).all(-1).sum(-1)
         for k, f in enumerate(idx):
             a = associate(predicted[k], points[k], gates[k])
             frames.assign[f], frames.conf[f], frames.dist[f] = a.point_of_marker, a.confidence, a.distance
@@ -233,8 +239,13 @@ class Tracker:
         return frames.score(self.options.explained_radius, idx)
 
     def holds(self, frames: _Frames, idx, typical: int) -> np.ndarray:
+        """Tracking holds a frame that assigned most of the markers it could (the take's typical
+        count, or fewer where fewer points were recorded) with a low residual. Counted on
+        assignments, not on the explained score, so that shifted or noisy points (which the
+        score does not count) do not send a well-tracked frame back to the network."""
         o = self.options
-        return (self.score(frames, idx) >= o.hold_fraction * typical) & (frames.residual[idx] <= o.hold_residual)
+        expected = np.minimum(typical, frames.visible[idx])
+        return (frames.count(idx) >= o.hold_fraction * expected) & (frames.residual[idx] <= o.hold_residual)
 
     def seed_frames(self, points, network_targets, network_sigma, betas, frames: _Frames, idx):
         """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds,
@@ -340,7 +351,7 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
         score = tracker.score(frames, c) - np.clip(frames.residual[c], 0, 1)  # score first, residual breaks ties
         seeds.append(int(c[np.argmax(score)]))
     seeds = np.array(seeds)
-    typical = max(1, int(np.median(tracker.score(frames, seeds))))
+    typical = max(1, int(np.median(frames.count(seeds))))
     kept = _Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
     kept.copy_rows(frames, seeds)
     kept.state[seeds] = TRACK_SEED
@@ -359,8 +370,9 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
             tracks.append((left, span, TRACK_FORWARD))
         if right < num_frames:
             tracks.append((right, span[::-1], TRACK_BACKWARD))
+    interval = max(1, int(round(o.reacquire_interval_s * fps)))
     _run_tracks(tracker, points, frames, tracks, betas, typical, run_network, progress, cancel,
-                total=2 * int(usable.sum()), keep_better=True)
+                total=2 * int(usable.sum()), keep_better=True, interval=interval)
     timings["track_s"] = time.perf_counter() - started
 
     # ------------------------------------------------------------ repair the runs that did not hold
@@ -381,7 +393,7 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
             repair_tracks.append((before, span, TRACK_FORWARD))
     if repair_tracks and not (cancel is not None and cancel.is_set()):
         _run_tracks(tracker, points, frames, repair_tracks, betas, typical, run_network, None, cancel, total=0,
-                    keep_better=True)
+                    keep_better=True, interval=interval)
         done = np.flatnonzero(frames.done)
         holds[done] = tracker.holds(frames, done, typical)
     timings["repair_s"] = time.perf_counter() - started
@@ -432,7 +444,8 @@ def start_state(points, frames: "_Frames", rows) -> TrackState:
                       frames.rot[rows].copy(), frames.trans[rows].copy(), frames.sigma[rows].copy())
 
 
-def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, typical, run_network, names) -> "_Frames":
+def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, typical, run_network, names,
+          may_reacquire: np.ndarray | None = None) -> "_Frames":
     """One frame for each of B tracks: predict -> associate -> fit -> (re-acquire where lost).
     ``points_now`` (B, N, 3); ``run_network(rows) -> (targets, sigma)`` for rows of this batch.
     Returns the B frames' results."""
@@ -447,7 +460,10 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     local = np.arange(batch)
     tracker.associate_batch(predicted, gates, points_now, out, local)
     tracker.fit_assigned(points_now, out, local, betas, (state.rot, state.trans), tracker.track_fit)
-    lost = np.flatnonzero(~tracker.holds(out, local, typical))
+    lost_mask = ~tracker.holds(out, local, typical)
+    if may_reacquire is not None:
+        lost_mask &= may_reacquire
+    lost = np.flatnonzero(lost_mask)
     if len(lost) and run_network is not None:  # re-acquire: the network, then seed-style association
         targets, sigma = run_network(lost)
         retry = _Frames(len(lost), num_markers, tracker.num_landmarks, state.rot.shape[1], TRACK_REACQUIRED)
@@ -459,20 +475,26 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
 
 
 def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typical, run_network, progress, cancel,
-                total: int, keep_better: bool = False):
+                total: int, keep_better: bool = False, interval: int = 1):
     """Step every track one frame at a time, all tracks together. A track: (start frame, the
     frames it visits in order, state name). ``keep_better``: a frame already labeled keeps its
     old result unless the new one explains more markers (another pass over it)."""
     starts = np.array([t[0] for t in tracks], dtype=np.int64)
     state = start_state(points[starts], frames, starts)
     steps = max((len(t[1]) for t in tracks), default=0)
+    cooldown = np.zeros(len(tracks), dtype=np.int64)  # frames until a track may ask the network again
     done_count = 0
     for step in range(steps):
         active = np.array([k for k, t in enumerate(tracks) if step < len(t[1])], dtype=np.int64)
         idx = np.array([tracks[k][1][step] for k in active], dtype=np.int64)
         names = [tracks[k][2] for k in active]
+        may = cooldown[active] <= 0
         out = _step(tracker, points[idx], state.take(active), betas, typical,
-                    lambda rows: run_network(idx[rows]), names)
+                    lambda rows: run_network(idx[rows]), names, may_reacquire=may)
+        # A try that did not beat tracking waits ``interval`` frames before the next.
+        reacquired = out.state == TRACK_REACQUIRED
+        failed = may & ~reacquired & ~tracker.holds(out, np.arange(len(idx)), typical)
+        cooldown[active] = np.where(failed, interval, cooldown[active] - 1)
         local = np.arange(len(idx))
         write = np.ones(len(idx), dtype=bool)
         if keep_better:
@@ -536,22 +558,25 @@ class CausalTracker:
     The first frame, and any frame after tracking lost hold, is acquired through ``network``
     (one frame's cloud -> landmark targets (1, L, 3) and sigma (1, L) or None); the others are
     predicted from the frames before them. ``typical``: the number of markers a frame of this
-    subject explains (held frames' median, learned as it runs when not given)."""
+    subject assigns (held frames' median, learned as it runs when not given); ``fps``: the stream's
+    rate (paces re-acquisition tries)."""
 
-    def __init__(self, tracker: Tracker, betas, network=None, typical: int | None = None):
+    def __init__(self, tracker: Tracker, betas, network=None, typical: int | None = None, fps: float = 120.0):
         self.tracker, self.network = tracker, network
         self.betas = np.asarray(betas, dtype=np.float64)
         self.fixed_typical = typical
         self.state: TrackState | None = None
-        self.scores: list[int] = []
+        self.counts: list[int] = []  # assigned markers of the frames that held
+        self.interval = max(1, int(round(tracker.options.reacquire_interval_s * fps)))
+        self.cooldown = 0
 
     @property
     def typical(self) -> int:
         if self.fixed_typical is not None:
             return self.fixed_typical
-        if not self.scores:
+        if not self.counts:
             return 1
-        return max(1, int(np.median(self.scores[-600:])))
+        return max(1, int(np.median(self.counts[-600:])))
 
     def reset(self) -> None:
         self.state = None
@@ -572,11 +597,15 @@ class CausalTracker:
             out = self._acquire(points)
         else:
             network = None if self.network is None else (lambda rows: self.network(points))
-            out = _step(tracker, points[None], self.state, self.betas, self.typical, network, [TRACK_FORWARD])
-        score = int(tracker.score(out)[0])
+            may = np.array([self.cooldown <= 0])
+            out = _step(tracker, points[None], self.state, self.betas, self.typical, network, [TRACK_FORWARD],
+                        may_reacquire=may)
+            failed = may[0] and out.state[0] != TRACK_REACQUIRED and not tracker.holds(out, np.arange(1), self.typical)[0]
+            self.cooldown = self.interval if failed else self.cooldown - 1
+        count = int(out.count()[0])
         holds = bool(tracker.holds(out, np.arange(1), self.typical)[0]) if out.done[0] else False
         if holds:
-            self.scores.append(score)
+            self.counts.append(count)
         if not out.done[0]:
             self.state = None
         elif self.state is None:
