@@ -4,7 +4,6 @@ SO(3) Jacobians, Barron's loss and the L-BFGS energy gradient, all against finit
 import numpy as np
 import pytest
 
-from noisetail_addon.core.fit.fast_landmarks import FastLandmarks
 from noisetail_addon.core.fit.jacobians import LandmarkJacobian
 from noisetail_addon.core.fit.noise_aware import BodyFitter, FitOptions, _Problem, _State
 from noisetail_addon.core.fit.prior import GaussianPosePrior
@@ -41,7 +40,6 @@ def test_landmark_forward_matches_the_full_mesh_and_its_shape_cache_follows_the_
             offsets = np.einsum("bmrc,mc->bmr", np.einsum("mj,bjrc->bmrc", body.weights[marks.marker_vertices],
                                                           full.skinning[..., :3]), marks.offsets)
             np.testing.assert_allclose(surface - offsets, full.vertices[:, marks.marker_vertices], atol=1e-12)
-        assert FastLandmarks(marks).compute(shapes[1], pose, trans).landmarks.shape == result.landmarks.shape
 
 
 def test_sparse_jacobian_equals_dense_and_normal_equations():

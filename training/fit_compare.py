@@ -36,7 +36,6 @@ from pathlib import Path
 import numpy as np
 
 from noisetail_addon.core.body import load_body
-from noisetail_addon.core.fit.fast_landmarks import FastLandmarks
 from noisetail_addon.core.fit.noise_aware import BodyFitter, FitOptions
 from noisetail_addon.core.fit.prior import load_pose_prior
 from noisetail_addon.core.fit.synthetic import data_noise, model_noise
@@ -178,7 +177,7 @@ def run(args) -> dict:
         bench = synthetic_bench(body, layout, prior, args.frames or 300, rng)
         source = "synthetic"
     marks = LayoutLandmarks(body, layout)
-    fast = FastLandmarks(marks)
+    fast = marks
     base = FitOptions(stage1_iterations=args.stage1, stage2_iterations=args.stage2, lbfgs_chunk=1)
     table = method_table(base)
     methods = args.methods or ["plain", "barron", "ours_m", "ours_mj"]

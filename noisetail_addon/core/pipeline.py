@@ -29,7 +29,6 @@ from pathlib import Path
 import numpy as np
 
 from .body import BodyModel, load_body
-from .fit.fast_landmarks import FastLandmarks
 from .fit.noise_aware import BodyFitter, FitOptions
 from .fit.prior import load_pose_prior
 from .fit.take_fit import STATUS_CANCELLED, TakeFitOptions, fit_take
@@ -408,7 +407,7 @@ def live_tracker(model, body=None, layout=None, betas=None, options=None, fps: f
 
 
 def _make_fitter(body: BodyModel, layout: Layout, opts: "SolveOptions") -> BodyFitter:
-    return BodyFitter(FastLandmarks(LayoutLandmarks(body, layout)), load_pose_prior(opts.prior), opts.fit_options())
+    return BodyFitter(LayoutLandmarks(body, layout), load_pose_prior(opts.prior), opts.fit_options())
 
 
 @dataclass

@@ -15,7 +15,6 @@ from .linsolve import solve_spd
 from ..layouts.landmarks import LayoutLandmarks
 from ..rotations import matrix_to_axis_angle
 from .jacobians import LandmarkJacobian, update_local_rotations
-from .fast_landmarks import as_fast
 
 
 @dataclass
@@ -96,9 +95,9 @@ def fit_poses(landmarks: LayoutLandmarks, targets: np.ndarray, betas=None, rot_l
     filled = np.where(visible[..., None], targets, 0.0)
     if options.jacobian not in ("sparse", "dense"):
         raise ValueError(f"PoseFitOptions.jacobian must be 'sparse' or 'dense', got {options.jacobian!r}")
-    # A FastLandmarks passed in keeps its sparse Jacobian between calls (the calibrator's rounds).
-    fast = as_fast(landmarks)
-    jac_fn = fast.pose_jacobian if options.jacobian == "sparse" else LandmarkJacobian(fast.landmarks)
+    # The LayoutLandmarks passed in keeps its sparse Jacobian between calls (the calibrator's rounds).
+    fast = landmarks
+    jac_fn = fast.pose_jacobian if options.jacobian == "sparse" else LandmarkJacobian(fast)
     prior = options.pose_prior_weight
 
     per_frame_betas = betas is not None and np.ndim(betas) == 2 and np.shape(betas)[0] == batch

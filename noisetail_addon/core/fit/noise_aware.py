@@ -38,7 +38,7 @@ from scipy import optimize, sparse
 
 from .linsolve import solve_spd
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from .fast_landmarks import FastLandmarks, as_fast
+from ..layouts.landmarks import LayoutLandmarks
 from .frame_lm import rigid_align
 from .jacobians import update_local_rotations
 from .prior import GaussianPosePrior, load_pose_prior
@@ -132,7 +132,7 @@ class BodyFitter:
 
     def __init__(self, landmarks, prior: GaussianPosePrior | VAEPosePrior | None = None,
                  options: FitOptions | None = None):
-        self.fl: FastLandmarks = as_fast(landmarks)
+        self.fl: LayoutLandmarks = landmarks
         self.body = self.fl.body
         self.prior = prior if prior is not None else load_pose_prior()
         self.options = options or FitOptions()

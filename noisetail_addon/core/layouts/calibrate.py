@@ -19,7 +19,6 @@ import numpy as np
 from ..body.model import BodyModel, vertex_normals
 from ..fit.frame_lm import PoseFitOptions, fit_poses
 from ..fit.linsolve import solve_spd
-from ..fit.fast_landmarks import FastLandmarks
 from ..io.take import MarkerTake
 from .landmarks import LayoutLandmarks
 from .layout import Layout, LayoutMarker
@@ -125,18 +124,18 @@ class _Calibrator:
         self.rot = self.trans = None
         self.weights = np.isfinite(observed).all(-1).astype(np.float64)
         self.progress = progress
-        self._landmarks: FastLandmarks | None = None
+        self._landmarks: LayoutLandmarks | None = None
 
     def log(self, text: str):
         if self.progress:
             print(text, file=sys.stderr, flush=True)
 
-    def landmarks(self) -> FastLandmarks:
+    def landmarks(self) -> LayoutLandmarks:
         """The current layout's landmarks with their Jacobians, built once per layout (a placement
         round makes a new layout): the shaped-support cache and the Jacobians' precomputation then
         serve every pose and shape pass of the round."""
         if self._landmarks is None or self._landmarks.layout is not self.layout:
-            self._landmarks = FastLandmarks(LayoutLandmarks(self.body, self.layout))
+            self._landmarks = LayoutLandmarks(self.body, self.layout)
         return self._landmarks
 
     def fit_poses(self):

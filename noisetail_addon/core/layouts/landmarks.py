@@ -104,3 +104,31 @@ class LayoutLandmarks:
     def __call__(self, betas=None, pose=None, trans=None) -> np.ndarray:
         """(B, L, 3) landmarks for a batch of parameters."""
         return self.compute(betas, pose, trans).landmarks
+
+    # ------------------------------------------------------------------ the fitters' Jacobians
+    # Built once per layout on first use (they precompute per-layout structure; a fitter asks for
+    # them every iteration). They live in core.fit, which depends on this module, hence the
+    # imports inside.
+    @property
+    def num_landmarks(self) -> int:
+        return self.layout.num_landmarks
+
+    @property
+    def num_markers(self) -> int:
+        return self.layout.num_markers
+
+    @property
+    def pose_jacobian(self):
+        """The layout's ``core.fit.sparse_jacobian.SparseLandmarkJacobian`` (built once)."""
+        if getattr(self, "_pose_jacobian", None) is None:
+            from ..fit.sparse_jacobian import SparseLandmarkJacobian
+            self._pose_jacobian = SparseLandmarkJacobian(self)
+        return self._pose_jacobian
+
+    @property
+    def shape_jacobian(self):
+        """The layout's ``core.fit.sparse_jacobian.ShapeJacobian`` (built once)."""
+        if getattr(self, "_shape_jacobian", None) is None:
+            from ..fit.sparse_jacobian import ShapeJacobian
+            self._shape_jacobian = ShapeJacobian(self)
+        return self._shape_jacobian

@@ -14,7 +14,8 @@ without hardware, with the failure modes that make low-cost marker capture noisy
   bias near weak markers come out of the physics, not a rule.
 * Saturation: where a marker saturates the IR image the depth is invalid (0), as on the
   device; around it the marker's bloom (an exponential halo, ``halo_px``) dominates the return
-  and carries the marker's depth.
+  and carries the marker's depth - only approximately: stray light in the optics gives each
+  marker, in each sensor and frame, a range error of std ``halo_bias``.
 * Markers missed at grazing angles: the return falls smoothly to nothing as the angle between
   the skin normal and the sensor grows from ``grazing_deg[0]`` to ``grazing_deg[1]``.
 * Occlusion by the body, approximated by capsules between joints (``BODY_CAPSULES``); the same
@@ -103,8 +104,9 @@ class SimConfig:
     noise_base: float = 0.001            # m
     noise_quad: float = 0.0015           # m per m^2
     reference_amplitude: float = 400.0   # IR counts at which the noise model holds as written
-    ir_noise: float = 0.01               # relative IR noise (plus 4 counts)
-    depth_bias: float = 0.002            # m, std of each sensor's systematic offset
+    ir_noise: float = 0.02               # relative IR noise (plus 4 counts)
+    halo_bias: float = 0.004             # m, std of the error of the range a marker's bloom carries
+    depth_bias: float = 0.003            # m, std of each sensor's systematic offset
     depth_scale: float = 0.001           # std of each sensor's systematic scale error
     grazing_deg: tuple = (60.0, 85.0)    # return fades from 1 to 0 between these angles
     occlusion_margin: float = 0.03       # m, the last stretch of a line of sight not tested
@@ -608,7 +610,9 @@ class Simulator:
                 drawn, peak = self._visible(k, points, normals, caps_world)
                 cam = renderer.camera_from_world.apply(points[drawn])
                 radius = np.full(len(cam), config.marker_radius)
-                emit_cam, emit_r, emit_peak, emit_range = [cam], [radius], [peak[drawn]], [np.linalg.norm(cam, axis=1) - radius]
+                stray = self.rng.normal(0.0, config.halo_bias, len(cam)) if config.halo_bias > 0 else 0.0
+                emit_cam, emit_r, emit_peak = [cam], [radius], [peak[drawn]]
+                emit_range = [np.linalg.norm(cam, axis=1) - radius + stray]
                 if ghosts and config.ghost_rate > 0:
                     for pos, kind, amp in self._ghosts(k, points[drawn], caps_world):
                         gcam = renderer.camera_from_world.apply(pos[None])

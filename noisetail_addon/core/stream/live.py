@@ -59,7 +59,7 @@ class LiveOptions:
     min_cutoff: float = 1.5              # Hz
     beta: float = 0.3
     silent_after_s: float = 0.5          # no frame for this long: the source shows as silent
-    reacquire_after_lost: int = 30       # consecutive lost frames -> reset the tracker
+    reacquire_after_lost: int = 5        # consecutive lost frames -> reset the tracker
     reacquire_after_gap_s: float = 1.0   # a capture-clock gap this long -> reset the tracker
     blas_threads: int | None = 1         # OpenBLAS threads while the solver runs (None: leave as is)
     record_poses: bool = False           # keep every published pose (for baking an action)
@@ -136,7 +136,7 @@ class LiveSolver:
         self._step_cost = None   # EMA seconds per iteration
         self._period = None      # EMA of the capture-clock frame period
         self._times: list[float] = []  # capture times of the tracker's last two frames
-        self._last_state, self._last_holds = None, False
+        self._state_before, self._last_state, self._last_holds = None, None, False
         self.cpu_s = 0.0
         self.started = None
 
@@ -266,7 +266,7 @@ class LiveSolver:
         if out.state in ACQUIRED_STATES:
             self.counts["acquisitions"] += 1
         self._lost_run = self._lost_run + 1 if out.state == "lost" else 0
-        self._last_state, self._last_holds = out.state, bool(out.holds)
+        self._state_before, self._last_state, self._last_holds = self._last_state, out.state, bool(out.holds)
         pose = LivePose(index=self.counts["solved"], sequence=frame.sequence, capture_time=frame.capture_time,
                         clock=frame.clock, received=frame.received, ready=ready, latency_s=latency, solve_s=solve_s,
                         rot=rot, poses=poses, trans=np.asarray(trans, dtype=np.float64), points=frame.points,
@@ -289,9 +289,12 @@ class LiveSolver:
         state = self.tracker.state
         if state is None:
             return
-        if self._last_state not in TRACKED_STATES:
-            # After (re-)acquisition the "previous" frame is from before the track was lost: no
-            # velocity to carry (the tracker would extrapolate the jump).
+        continued = self._last_state in TRACKED_STATES or (
+            self._last_state == "reacquired" and self._state_before in TRACKED_STATES)
+        if not continued:
+            # After a lost frame, or a re-acquisition that did not follow a tracked one, the
+            # "previous" frame does not belong to this track: no velocity to carry (the tracker
+            # would extrapolate the jump between them).
             state.observed_before = np.full_like(state.observed, np.nan)
             state.body_before = np.full_like(state.body, np.nan)
             return
