@@ -89,6 +89,10 @@ class SolveOptions:
     # Fit the network's joint landmarks too, beside the recorded markers (the network then runs on
     # every frame). Off: measured on CMU 01_01 it does not help once markers are labeled (README).
     network_joints: bool = False
+    # Gaps of a labeled marker up to this long are bridged from its own motion before the final fit
+    # (core.track.gapfill); the bridged samples stay flagged as filled. 0: off.
+    bridge_gaps_s: float = 0.25
+    track_options: dict | None = None  # core.track.TrackOptions fields by name (tuning, experiments)
 
     def fit_options(self) -> FitOptions:
         return FitOptions(method=self.method, use=self.use, solver=self.solver, sigma_init=self.sigma_init,
@@ -319,7 +323,8 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
         mode = "tracked"
         tracked, layout, fitter, calibration = _tracking_stage(take, model, body, layout, fitter, opts, timings,
                                                                progress, cancel)
-        labeled = tracked.labeled_points(points)
+        from .track.gapfill import bridge_gaps
+        labeled, _ = bridge_gaps(tracked.labeled_points(points), int(round(opts.bridge_gaps_s * take.fps)))
         targets = np.concatenate([labeled, np.full((take.num_frames, len(layout.joints), 3), np.nan)], axis=1)
         if opts.network_joints:
             t_net = time.perf_counter()
@@ -431,7 +436,7 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
         targets, sigma, _ = model_landmarks(model, points[idx], np.ones(len(idx), bool), opts.inference_batch, layout)
         return targets, sigma
 
-    tracker = Tracker(fitter, TrackOptions())
+    tracker = Tracker(fitter, TrackOptions(**(opts.track_options or {})))
     t0 = time.perf_counter()
     tracked = track_take(points, usable, take.fps, tracker, network, betas=opts.betas, progress=progress, cancel=cancel)
     timings.update({f"track_{k}": v for k, v in tracked.timings.items()})
@@ -456,7 +461,7 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
         calibration = _Calibration(betas, summary)
         # Label again with the subject's placement and shape.
         t0 = time.perf_counter()
-        tracker = Tracker(fitter, TrackOptions())
+        tracker = Tracker(fitter, TrackOptions(**(opts.track_options or {})))
         tracked = track_take(points, usable, take.fps, tracker, network, betas=betas, cancel=cancel)
         timings["relabel_s"] = timings.get("relabel_s", 0.0) + time.perf_counter() - t0
         for k, v in tracked.timings.items():

@@ -60,6 +60,7 @@ class CalibrationOptions:
     association_radius: float = 0.06     # m
     min_shared_frames: int = 8
     max_nfev: int = 60
+    depth_offsets: bool = True           # estimate a constant depth offset per sensor (ToF bias)
     outlier_sigma: float = 5.0
     gamma_radius: float = 0.03           # m, clustering the floor markers over frames
     gamma_min_share: float = 0.3         # a floor marker is seen in at least this share of frames
@@ -77,9 +78,15 @@ class SensorCalibration:
     world: str = WORLD_DESCRIPTION
     gravity: dict | None = None
     report: dict = field(default_factory=dict)
+    depth_offsets: list | None = None   # m per sensor: the sensor reads depth this much too far
 
     def __post_init__(self):
         count = len(self.names)
+        if self.depth_offsets is None:
+            self.depth_offsets = [0.0] * count
+        if len(self.depth_offsets) != count or not np.isfinite(np.asarray(self.depth_offsets, dtype=float)).all():
+            raise SensorDataError("depth_offset", f"need one finite depth offset per sensor, got {self.depth_offsets!r}")
+        self.depth_offsets = [float(v) for v in self.depth_offsets]
         if count < 1:
             raise SensorDataError("sensors", "a calibration needs at least one sensor")
         if len(self.intrinsics) != count or len(self.world_from_sensor) != count:
@@ -99,8 +106,10 @@ class SensorCalibration:
             "world": self.world,
             "camera_convention": CAMERA_CONVENTION,
             "marker_radius": self.marker_radius,
-            "sensors": [{"name": name, "intrinsics": intr.to_dict(), "world_from_sensor": pose.to_dict()}
-                        for name, intr, pose in zip(self.names, self.intrinsics, self.world_from_sensor)],
+            "sensors": [{"name": name, "intrinsics": intr.to_dict(), "world_from_sensor": pose.to_dict(),
+                         "depth_offset_m": offset}
+                        for name, intr, pose, offset in zip(self.names, self.intrinsics, self.world_from_sensor,
+                                                            self.depth_offsets)],
             "gravity": self.gravity,
             "report": self.report,
         }
@@ -117,11 +126,15 @@ class SensorCalibration:
         sensors = data.get("sensors")
         if not isinstance(sensors, list) or not sensors:
             raise SensorDataError("calibration.sensors", "must be a non-empty list")
-        names, intrinsics, poses = [], [], []
+        names, intrinsics, poses, offsets = [], [], [], []
         for i, entry in enumerate(sensors):
             where = f"calibration.sensors[{i}]"
             if not isinstance(entry, dict):
                 raise SensorDataError(where, "must be an object")
+            offset = entry.get("depth_offset_m", 0.0)
+            if not isinstance(offset, (int, float)) or isinstance(offset, bool) or not np.isfinite(offset):
+                raise SensorDataError(f"{where}.depth_offset_m", f"must be a finite number, got {offset!r}")
+            offsets.append(float(offset))
             names.append(str(entry.get("name", f"sensor{i}")))
             intrinsics.append(Intrinsics.from_dict(entry.get("intrinsics"), f"{where}.intrinsics"))
             poses.append(RigidTransform.from_dict(entry.get("world_from_sensor"), f"{where}.world_from_sensor"))
@@ -129,7 +142,11 @@ class SensorCalibration:
         if not isinstance(radius, (int, float)) or not np.isfinite(radius) or radius < 0:
             raise SensorDataError("calibration.marker_radius", f"must be a non-negative number, got {radius!r}")
         return cls(names, intrinsics, poses, float(radius), str(data.get("world", WORLD_DESCRIPTION)),
-                   data.get("gravity"), data.get("report") or {})
+                   data.get("gravity"), data.get("report") or {}, offsets)
+
+    def sensor_points(self, k: int, positions: np.ndarray) -> np.ndarray:
+        """Sensor k's camera-frame marker positions in the world, its depth offset removed."""
+        return self.world_from_sensor[k].apply(correct_depth(positions, self.depth_offsets[k]))
 
     @classmethod
     def load(cls, path) -> "SensorCalibration":
@@ -140,6 +157,15 @@ class SensorCalibration:
         except json.JSONDecodeError as exc:
             raise SensorDataError("calibration", f"{path}: not JSON ({exc})") from None
         return cls.from_dict(data)
+
+
+def correct_depth(positions: np.ndarray, offset: float) -> np.ndarray:
+    """Camera-frame points moved along their rays so that their depth is ``offset`` smaller."""
+    positions = np.asarray(positions, dtype=np.float64)
+    if not offset or len(positions) == 0:
+        return positions
+    z = positions[:, 2:3]
+    return positions * ((z - offset) / np.where(np.abs(z) > 1e-9, z, 1e-9))
 
 
 def _jsonable(value):
@@ -279,6 +305,9 @@ def associate(wand: list, ref_from: list[RigidTransform], radius: float):
 
 @dataclass
 class _Problem:
+    """Parameters: [rotation vector, translation] of sensors 1..K-1 (ref_from_sensor), then
+    (optionally) one depth offset per sensor, then the wand points (reference frame)."""
+
     intrinsics: list
     point_of: np.ndarray    # (n,) index of the observation's wand point
     sensor: np.ndarray      # (n,)
@@ -288,16 +317,23 @@ class _Problem:
     pixel_sigma: float
     num_points: int
     num_sensors: int
+    offsets: bool = False
+
+    @property
+    def num_offsets(self) -> int:
+        return self.num_sensors if self.offsets else 0
 
     def unpack(self, x):
         k = self.num_sensors - 1
-        rot = np.concatenate([np.eye(3)[None], axis_angle_to_matrix(x[:6 * k].reshape(k, 6)[:, :3])])
-        trans = np.concatenate([np.zeros((1, 3)), x[:6 * k].reshape(k, 6)[:, 3:]])
-        points = x[6 * k:].reshape(self.num_points, 3)
-        return rot, trans, points
+        poses = x[:6 * k].reshape(k, 6)
+        rot = np.concatenate([np.eye(3)[None], axis_angle_to_matrix(poses[:, :3])])
+        trans = np.concatenate([np.zeros((1, 3)), poses[:, 3:]])
+        offsets = x[6 * k:6 * k + self.num_offsets] if self.offsets else np.zeros(self.num_sensors)
+        points = x[6 * k + self.num_offsets:].reshape(self.num_points, 3)
+        return rot, trans, offsets, points
 
     def predict(self, x):
-        rot, trans, points = self.unpack(x)
+        rot, trans, offsets, points = self.unpack(x)
         rel = points[self.point_of] - trans[self.sensor]
         cam = np.einsum("nji,nj->ni", rot[self.sensor], rel)  # R^T (X - t)
         fx = np.array([c.fx for c in self.intrinsics])[self.sensor]
@@ -306,7 +342,7 @@ class _Problem:
         cy = np.array([c.cy for c in self.intrinsics])[self.sensor]
         zc = np.where(cam[:, 2] > 1e-6, cam[:, 2], 1e-6)
         uv = np.stack([fx * cam[:, 0] / zc + cx, fy * cam[:, 1] / zc + cy], axis=1)
-        return uv, cam[:, 2]
+        return uv, cam[:, 2] + offsets[self.sensor]
 
     def residuals(self, x):
         uv, z = self.predict(x)
@@ -322,14 +358,18 @@ class _Problem:
             for r in range(3):
                 rows.append(obs_rows[has_pose, r])
                 cols.append(6 * (self.sensor[has_pose] - 1) + j)
+        if self.offsets:
+            rows.append(obs_rows[:, 2])
+            cols.append(6 * k + self.sensor)
+        first_point = 6 * k + self.num_offsets
         for j in range(3):
             for r in range(3):
                 rows.append(obs_rows[:, r])
-                cols.append(6 * k + 3 * self.point_of + j)
+                cols.append(first_point + 3 * self.point_of + j)
         rows = np.concatenate(rows)
         cols = np.concatenate(cols)
         return sparse.coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)),
-                                 shape=(3 * n, 6 * k + 3 * self.num_points)).tocsr()
+                                 shape=(3 * n, first_point + 3 * self.num_points)).tocsr()
 
 
 def bundle_adjust(wand: list, intrinsics: list, ref_from: list[RigidTransform], options: CalibrationOptions,
@@ -343,24 +383,27 @@ def bundle_adjust(wand: list, intrinsics: list, ref_from: list[RigidTransform], 
     rounds = []
     poses = list(ref_from)
     points_world = None
+    offsets = np.zeros(num_sensors if options.depth_offsets else 0)
     for round_index in range(2):
         f, s = frames[keep], sensors[keep]
         used, point_of = np.unique(f, return_inverse=True)
         z = pos[keep, 2]
         problem = _Problem(intrinsics, point_of, s, uv[keep], z,
                            options.depth_sigma_base + options.depth_sigma_quad * z * z, options.pixel_sigma,
-                           len(used), num_sensors)
+                           len(used), num_sensors, options.depth_offsets)
         world = np.stack([poses[k].apply(p) for k, p in zip(s, pos[keep])])
         counts = np.bincount(point_of, minlength=len(used))[:, None]
         init_points = np.stack([np.bincount(point_of, world[:, i], minlength=len(used)) for i in range(3)], 1) / counts
         x0 = np.concatenate([np.concatenate([poses[k].rotvec, poses[k].translation]) for k in range(1, num_sensors)]
-                            + [init_points.ravel()])
+                            + [offsets] + [init_points.ravel()])
         start = time.perf_counter()
         result = least_squares(problem.residuals, x0, jac_sparsity=problem.sparsity(), method="trf",
                                loss=options.loss, f_scale=options.loss_scale, x_scale="jac",
                                max_nfev=options.max_nfev, tr_solver="lsmr")
-        rot, trans, points = problem.unpack(result.x)
+        rot, trans, fitted_offsets, points = problem.unpack(result.x)
         poses = [RigidTransform(rot[k], trans[k]) for k in range(num_sensors)]
+        if options.depth_offsets:
+            offsets = fitted_offsets
         res = result.fun.reshape(-1, 3)
         norm = np.sqrt((res ** 2).sum(axis=1) / 3.0)
         rounds.append({"observations": int(keep.sum()), "frames": int(len(used)), "cost": float(result.cost),
@@ -374,7 +417,8 @@ def bundle_adjust(wand: list, intrinsics: list, ref_from: list[RigidTransform], 
             keep[idx[bad]] = False
     used, points, problem, x = points_world
     uv_pred, z_pred = problem.predict(x)
-    obs_world = np.stack([poses[k].apply(p) for k, p in zip(problem.sensor, pos[keep])])
+    off = offsets if options.depth_offsets else np.zeros(num_sensors)
+    obs_world = np.stack([poses[k].apply(correct_depth(p[None], off[k])[0]) for k, p in zip(problem.sensor, pos[keep])])
     err3d = np.linalg.norm(obs_world - points[problem.point_of], axis=1)
     reproj = np.linalg.norm(uv_pred - problem.uv, axis=1)
     depth_err = z_pred - problem.z
@@ -384,6 +428,7 @@ def bundle_adjust(wand: list, intrinsics: list, ref_from: list[RigidTransform], 
         mine = problem.sensor == k
         details["per_sensor"][k] = {
             "observations": int(mine.sum()),
+            "depth_offset_mm": float(1000 * offsets[k]) if options.depth_offsets else None,
             "reprojection_rms_px": float(np.sqrt(np.mean(reproj[mine] ** 2))) if mine.any() else None,
             "depth_rms_mm": float(1000 * np.sqrt(np.mean(depth_err[mine] ** 2))) if mine.any() else None,
             "residual_3d_rms_mm": float(1000 * np.sqrt(np.mean(err3d[mine] ** 2))) if mine.any() else None,
@@ -393,6 +438,7 @@ def bundle_adjust(wand: list, intrinsics: list, ref_from: list[RigidTransform], 
     details["depth_rms_mm"] = float(1000 * np.sqrt(np.mean(depth_err ** 2)))
     details["residual_3d_rms_mm"] = float(1000 * np.sqrt(np.mean(err3d ** 2)))
     details["wand_points"] = points
+    details["depth_offsets"] = off
     details["wand_frames"] = used
     return poses, details
 
@@ -437,13 +483,15 @@ def _frame_from(corner, long_edge, up, marker_radius) -> RigidTransform:
     return RigidTransform(basis.T, -basis.T @ origin)
 
 
-def floor_markers(floor: list, ref_from: list[RigidTransform], options: CalibrationOptions) -> np.ndarray:
+def floor_markers(floor: list, ref_from: list[RigidTransform], options: CalibrationOptions,
+                  offsets=None) -> np.ndarray:
     """The three Γ markers (reference frame) from the floor capture."""
     pts, frame_of = [], []
+    offsets = np.zeros(len(ref_from)) if offsets is None else offsets
     for i, frame in enumerate(floor):
         for k, obs in enumerate(frame):
             if len(obs):
-                pts.append(ref_from[k].apply(obs.positions))
+                pts.append(ref_from[k].apply(correct_depth(obs.positions, offsets[k])))
                 frame_of.extend([i] * len(obs))
     if not pts:
         raise SensorDataError("floor", "no markers seen in the floor capture")
@@ -485,6 +533,7 @@ def calibrate_sensors(wand: list, intrinsics: Sequence[Intrinsics], names: Seque
         raise SensorDataError("wand", f"only {len(np.unique(frames))} wand frames seen by two sensors or more")
     ref_from, details = bundle_adjust(wand, intrinsics, init, options, frames, sensors, picks)
     wand_points = details.pop("wand_points")
+    offsets = details.pop("depth_offsets")
     details.pop("wand_frames")
     report = {
         "wand_frames": len(wand),
@@ -497,7 +546,7 @@ def calibrate_sensors(wand: list, intrinsics: Sequence[Intrinsics], names: Seque
     gravity = None
     world = WORLD_WITHOUT_GRAVITY
     if floor:
-        gamma = floor_markers(floor, ref_from, options)
+        gamma = floor_markers(floor, ref_from, options, offsets)
         world_from_ref, info = gamma_frame(gamma, marker_radius)
         heights = [(world_from_ref @ pose).translation[1] for pose in ref_from]
         warnings = []
@@ -517,4 +566,4 @@ def calibrate_sensors(wand: list, intrinsics: Sequence[Intrinsics], names: Seque
     wand_world = world_from_ref.apply(wand_points)
     report["wand_extent_m"] = (wand_world.max(0) - wand_world.min(0)).tolist()
     report["seconds"] = time.perf_counter() - start
-    return SensorCalibration(names, intrinsics, poses, marker_radius, world, gravity, report)
+    return SensorCalibration(names, intrinsics, poses, marker_radius, world, gravity, report, list(offsets))

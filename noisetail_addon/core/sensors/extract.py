@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .camera import Intrinsics, SensorDataError
@@ -53,7 +53,7 @@ class ExtractOptions:
     marker_radius: float = 0.007    # m; the measured depth is the marker's near surface
     depth_unit: float = 0.001       # metres per count of an integer depth map (Azure: mm)
     min_depth: float = 0.2          # m; depth samples outside [min_depth, max_depth] are dropped
-    max_depth: float = 10.0
+    max_depth: float = 10.0         # (at most 15.9: the per-blob median sorts on one float key)
     max_bright_pixels: int = 60000  # a frame with more bright pixels is flooded (returns nothing)
 
     def __post_init__(self):
@@ -65,6 +65,8 @@ class ExtractOptions:
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0 or (value == 0 and name in ("mad_k", "depth_unit", "max_depth")):
                 raise SensorDataError(name, f"must be a finite {'positive' if name in ('mad_k', 'depth_unit', 'max_depth') else 'non-negative'} number, got {value!r}")
+        if self.max_depth >= 15.99:
+            raise SensorDataError("max_depth", f"must be below 15.99 m, got {self.max_depth!r}")
         if self.min_area < 1 or self.max_area < self.min_area:
             raise SensorDataError("max_area", f"need 1 <= min_area <= max_area, got {self.min_area}, {self.max_area}")
         if self.min_samples < 1:
@@ -124,8 +126,9 @@ _NEIGHBOURS_4 = ((0, 1), (0, -1), (1, 0), (-1, 0))
 
 
 def _group_median(values: np.ndarray, groups: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-group medians (NaN for empty groups) and counts."""
-    order = np.lexsort((values, groups))
+    """Per-group medians (NaN for empty groups) and counts. ``values`` must lie in [0, 16):
+    depths and deviations in metres, so one float key (group * 16 + value) sorts both at once."""
+    order = np.argsort(groups * 16.0 + np.minimum(values, 15.999))
     counts = np.bincount(groups, minlength=num_groups)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     sorted_values = values[order]
@@ -159,6 +162,7 @@ class MarkerExtractor:
             raise SensorDataError("options", f"must be an ExtractOptions, got {type(self.options).__name__}")
         self._stride = intrinsics.width + 2
         self._index = np.full((intrinsics.height + 2) * self._stride, -1, dtype=np.int32)
+        self._stamp = np.full_like(self._index, -1)
 
     def __call__(self, ir, depth) -> MarkerObservations:
         options, intrinsics = self.options, self.intrinsics
@@ -177,16 +181,14 @@ class MarkerExtractor:
         index = self._index
         index[padded] = np.arange(n, dtype=np.int32)
         try:
-            # Connected components over the bright pixels (8-connected).
-            edges_a, edges_b = [], []
-            for dr, dc in _NEIGHBOURS_FORWARD:
-                pos = index[padded + (dr * stride + dc)]
-                hit = np.flatnonzero(pos >= 0)
-                edges_a.append(hit)
-                edges_b.append(pos[hit])
-            a = np.concatenate(edges_a)
-            b = np.concatenate(edges_b)
-            graph = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n)).tocsr()
+            # Connected components over the bright pixels (8-connected). Each pixel's forward
+            # neighbours, row by row, are already a CSR adjacency: no sorting, no COO.
+            forward = np.stack([index[padded + (dr * stride + dc)] for dr, dc in _NEIGHBOURS_FORWARD], axis=1)
+            linked = forward >= 0
+            indptr = np.zeros(n + 1, dtype=np.int32)
+            np.cumsum(linked.sum(axis=1), out=indptr[1:])
+            neighbours = forward[linked]
+            graph = csr_matrix((np.ones(len(neighbours)), neighbours, indptr), shape=(n, n))
             num_blobs, label = connected_components(graph, directed=False)
 
             # Contour samples: inner contour = bright pixels with a 4-neighbour that is not
@@ -221,9 +223,16 @@ class MarkerExtractor:
         if options.ring != "inner":
             ids = np.concatenate(outer_ids)
             labs = np.concatenate(outer_labels)
-            ids, first = np.unique(ids, return_index=True)  # a pixel outside two blobs counts once
-            sample_ids.append(ids)
-            sample_labels.append(labs[first])
+            # A pixel outside two blobs (or next to two boundary pixels) counts once: stamp each
+            # candidate's number into the scratch image and keep the one that stuck.
+            scratch = self._stamp
+            spot = (ids // width + 1) * stride + (ids % width + 1)
+            number = np.arange(len(ids), dtype=np.int32)
+            scratch[spot] = number
+            once = scratch[spot] == number
+            scratch[spot] = -1
+            sample_ids.append(ids[once])
+            sample_labels.append(labs[once])
         sample_ids = np.concatenate(sample_ids)
         sample_labels = np.concatenate(sample_labels)
 

@@ -69,7 +69,7 @@ def observations_to_world(observations: Sequence[MarkerObservations], calibratio
         if not isinstance(obs, MarkerObservations):
             raise SensorDataError(f"observations[{k}]", f"must be MarkerObservations, got {type(obs).__name__}")
         if len(obs):
-            points.append(calibration.world_from_sensor[k].apply(obs.positions))
+            points.append(calibration.sensor_points(k, obs.positions))
             owner.append(np.full(len(obs), k))
             sigma.append(np.sqrt(obs.spread ** 2 / np.maximum(obs.inliers, 1) + POSITION_FLOOR ** 2))
     if not points:

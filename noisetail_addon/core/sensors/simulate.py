@@ -8,10 +8,11 @@ without hardware, with the failure modes that make low-cost marker capture noisy
   (``sigma = (noise_base + noise_quad * r^2) * sqrt(reference_amplitude / amplitude)``),
   plus a small per-sensor systematic error (offset and scale), as the Azure Kinect's
   specification allows.
-* Time-of-flight mixing. A pixel that sees two surfaces (a marker's halo over the skin behind
-  it, a body edge over the background) measures the phase of the sum of the two returns
-  (single-frequency phasors, modulation ``modulation_hz``): flying pixels at silhouettes and a
-  bias near weak markers come out of the physics, not a rule.
+* Mixed pixels. A pixel on a body silhouette sees the body and what lies behind it: it reads
+  the amplitude-weighted mean of the two ranges (flying pixels, ``flying_fraction`` of the
+  silhouette, random coverage). A pixel in a marker's bloom measures the phase of the sum of
+  the bloom's and the surface's returns (phasors at ``modulation_hz``, unwrapped next to the
+  stronger one): close to the marker where the bloom dominates, biased where it fades.
 * Saturation: where a marker saturates the IR image the depth is invalid (0), as on the
   device; around it the marker's bloom (an exponential halo, ``halo_px``) dominates the return
   and carries the marker's depth - only approximately: stray light in the optics gives each
@@ -364,7 +365,10 @@ class SensorRenderer:
                 ids = ids[self.rng.random(len(ids)) < config.flying_fraction]
                 cover = self.rng.uniform(0.15, 0.85, len(ids))
                 bg_r, bg_a = self.background_range[ids], self.background_amp[ids]
-                rng_range[ids] = self._mix(amp[ids] * cover, rng_range[ids], bg_a * (1 - cover), bg_r)
+                # The classic mixed pixel: the amplitude-weighted mean of the two ranges.
+                fg = amp[ids] * cover
+                bg = bg_a * (1 - cover)
+                rng_range[ids] = (fg * rng_range[ids] + bg * bg_r) / np.maximum(fg + bg, 1e-9)
                 amp[ids] = amp[ids] * cover + bg_a * (1 - cover)
 
         # Markers (and ghosts): saturated discs with an exponential bloom that carries their range.

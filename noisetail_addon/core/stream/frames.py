@@ -62,7 +62,8 @@ def check_count(count: int, limit: int = MAX_POINTS, what: str = "points") -> in
 
 def check_points(xyz: np.ndarray, metres_per_unit: float = 1.0, allow_missing: bool = True) -> np.ndarray:
     """Validate decoded coordinates (N, 3) in the source's units: finite, or a whole row NaN
-    (a missing slot) when ``allow_missing``; inf, partial NaN or implausible magnitudes raise."""
+    (a missing slot) when ``allow_missing``; inf, partial NaN or implausible magnitudes raise.
+    Returns the points (missing rows rewritten as quiet NaN: safe to compute with)."""
     nan = np.isnan(xyz)
     missing = nan.all(axis=1)
     if (nan.any(axis=1) & ~missing).any():
@@ -74,6 +75,9 @@ def check_points(xyz: np.ndarray, metres_per_unit: float = 1.0, allow_missing: b
         raise PacketError("non_finite", "infinite coordinate")
     if present.size and np.abs(present).max() * metres_per_unit > MAX_COORDINATE_M:
         raise PacketError("range", f"coordinate beyond {MAX_COORDINATE_M:g} m")
+    if missing.any():  # any NaN bit pattern (a signalling one too) becomes a plain quiet NaN
+        xyz = xyz.copy()
+        xyz[missing] = np.nan
     return xyz
 
 

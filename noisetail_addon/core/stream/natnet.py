@@ -193,6 +193,6 @@ def decode_frame(payload, version=(3, 1)) -> dict:
         points, ids = legacy.astype(np.float32), np.arange(1, legacy_count + 1, dtype=np.int32)
     if not np.isfinite(timestamp):
         raise PacketError("non_finite", "timestamp")
-    check_points(points, allow_missing=False)
+    points = check_points(points, allow_missing=False)
     return {"frame": int(frame_number), "timestamp": float(timestamp), "exposure_ticks": int(exposure),
             "points": points, "ids": ids}

@@ -86,7 +86,7 @@ def decode_frame(data) -> CloudFrame:
     if len(view) != message_size(count, with_conf):
         raise PacketError("size", f"{len(view)} bytes for {count} points (expected {message_size(count, with_conf)})")
     xyz = np.frombuffer(view, dtype="<f4", count=3 * count, offset=HEADER.size).reshape(count, 3)
-    check_points(xyz)
+    xyz = check_points(xyz)
     conf = None
     if with_conf:
         conf = check_confidence(np.frombuffer(view, dtype="<f4", count=count, offset=HEADER.size + 12 * count))
@@ -94,6 +94,19 @@ def decode_frame(data) -> CloudFrame:
     clock = CLOCK_SOURCE if flags & FLAG_SOURCE_CLOCK else CLOCK_UNIX
     return CloudFrame(points=xyz.astype(np.float64), sequence=int(sequence), capture_time=timestamp_us * 1e-6,
                       clock=clock, confidence=conf)
+
+
+def peek_sequence(data) -> int:
+    """The sequence number of a message whose header and size are sound (PacketError otherwise),
+    without decoding its points: for datagrams superseded by newer ones in the same read."""
+    view = memoryview(data)
+    if len(view) < HEADER.size:
+        raise PacketError("size", f"{len(view)} bytes is shorter than the {HEADER.size}-byte header")
+    magic, version, flags, sequence, count, _ = HEADER.unpack_from(view, 0)
+    if magic != MAGIC or version != VERSION or flags & ~KNOWN_FLAGS or count > MAX_POINTS \
+            or len(view) != message_size(count, bool(flags & FLAG_CONFIDENCE)):
+        return decode_frame(data).sequence  # raises the precise PacketError
+    return int(sequence)
 
 
 def tcp_message(message: bytes) -> bytes:
@@ -111,6 +124,7 @@ class TcpDeframer:
     def __init__(self, max_message: int = MAX_MESSAGE):
         self.max_message = max_message
         self._buffer = bytearray()
+        self.error: PacketError | None = None  # set when the stream broke after sound packets
 
     def feed(self, data: bytes) -> list[bytes]:
         self._buffer += data
@@ -119,6 +133,9 @@ class TcpDeframer:
             (size,) = LENGTH.unpack_from(self._buffer, 0)
             if not HEADER.size <= size <= self.max_message:
                 self._buffer.clear()
+                if out:  # hand on the sound messages before it; the stream is broken from here
+                    self.error = PacketError("framing", f"length prefix {size}")
+                    break
                 raise PacketError("framing", f"length prefix {size}")
             if len(self._buffer) < LENGTH.size + size:
                 break

@@ -145,18 +145,24 @@ class Deframer:
     def __init__(self, max_packet: int = MAX_PACKET):
         self.max_packet = max_packet
         self._buffer = bytearray()
+        self.error: PacketError | None = None  # set when the stream broke after sound packets
 
     def feed(self, data: bytes) -> list[tuple[int, bytes]]:
         self._buffer += data
         out = []
         while len(self._buffer) >= HEADER.size:
             size, packet_type = HEADER.unpack_from(self._buffer, 0)
+            problem = None
             if not HEADER.size <= size <= self.max_packet or packet_type not in PACKET_TYPES:
+                problem = f"packet size {size}, type {packet_type}"
+            elif packet_type in (TYPE_COMMAND, TYPE_ERROR, TYPE_XML) and size > HEADER.size + MAX_TEXT:
+                problem = f"{size}-byte text packet"
+            if problem is not None:
                 self._buffer.clear()
-                raise PacketError("framing", f"packet size {size}, type {packet_type}")
-            if packet_type in (TYPE_COMMAND, TYPE_ERROR, TYPE_XML) and size > HEADER.size + MAX_TEXT:
-                self._buffer.clear()
-                raise PacketError("framing", f"{size}-byte text packet")
+                if out:  # hand on the sound packets before it; the stream is broken from here
+                    self.error = PacketError("framing", problem)
+                    break
+                raise PacketError("framing", problem)
             if len(self._buffer) < size:
                 break
             out.append((packet_type, bytes(self._buffer[HEADER.size:size])))
@@ -212,7 +218,7 @@ def decode_data(payload: bytes, max_markers: int = MAX_POINTS) -> DataFrame:
         if len(body) != MARKERS_HEADER.size + stride * markers:
             raise PacketError("size", f"3D component of {len(body)} bytes for {markers} markers")
         rows = np.frombuffer(body, dtype=_MARKER_DTYPES[component], count=markers, offset=MARKERS_HEADER.size)
-        xyz = check_points(rows["xyz"].astype(np.float32), metres_per_unit=MM, allow_missing=True)
+        xyz = check_points(np.array(rows["xyz"], dtype=np.float32), metres_per_unit=MM, allow_missing=True)
         frame.components[component] = Markers(xyz, rows["id"].copy() if has_id else None,
                                               rows["residual"].copy() if has_res else None)
     if position != len(view):

@@ -17,6 +17,7 @@ from .sources import Source, open_source
 
 SEQUENCE_MODULUS = 1 << 32
 RESTART_FRAMES = 1000  # a sequence this far back is a restarted sender (a new take), not reordering
+RESYNC_AFTER = 30      # this many frames in a row "behind" the last one: resynchronise on them
 
 
 class FrameQueue:
@@ -65,6 +66,7 @@ class ReceiverStats:
         self.lost = 0              # sequence numbers never seen (network or sender loss)
         self.out_of_order = 0      # frames older than one already handed on (dropped)
         self.restarts = 0          # sender sequence restarted (e.g. a looping replay or a new QTM take)
+        self.superseded = 0        # datagrams not decoded: newer ones came in the same read
         self.connects = 0
         self.last_frame = None     # perf_counter of the last frame
         self.first_frame = None
@@ -78,12 +80,14 @@ class Receiver:
     def __init__(self, source, queue: FrameQueue | None = None, recorder=None, retry_s: float = 1.0,
                  poll_s: float = 0.05, on_frame=None):
         self.source: Source = open_source(source)
+        self.source.keep_all = recorder is not None
         self.queue = queue if queue is not None else FrameQueue()
         self.recorder = recorder
         self.retry_s, self.poll_s = retry_s, poll_s
         self.on_frame = on_frame
         self.stats = ReceiverStats()
         self._last_sequence = None
+        self._behind_run = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.cpu_s = 0.0
@@ -131,6 +135,7 @@ class Receiver:
                         self.source.status = "waiting for the source"
                         self._stop.wait(self.retry_s)
                         continue
+                self.source.keep_all = self.recorder is not None and not self.recorder.truncated
                 try:
                     frames = self.source.poll(self.poll_s)
                 except (OSError, ConnectionError) as exc:
@@ -155,14 +160,22 @@ class Receiver:
             if self._last_sequence is not None:
                 step = (frame.sequence - self._last_sequence) % SEQUENCE_MODULUS
                 back = SEQUENCE_MODULUS - step
-                if step == 0 or (step >= SEQUENCE_MODULUS // 2 and back <= RESTART_FRAMES):
+                behind = step == 0 or (step >= SEQUENCE_MODULUS // 2 and back <= RESTART_FRAMES)
+                if behind and self._behind_run < RESYNC_AFTER:
                     stats.out_of_order += 1
+                    self._behind_run += 1
                     continue
-                if step >= SEQUENCE_MODULUS // 2:
+                if behind or step >= SEQUENCE_MODULUS // 2:
+                    # a big step back is a new take; a long run of "old" frames means the last one
+                    # we took was the odd one out (a stray packet): follow the stream again
                     stats.restarts += 1
                 elif step > 1:
                     stats.lost += step - 1
             self._last_sequence = frame.sequence
+            self._behind_run = 0
+            if frame.points is None:  # superseded in its read by newer frames: counted, not decoded
+                stats.superseded += 1
+                continue
             stats.frames += 1
             stats.last_frame = now
             if stats.first_frame is None:

@@ -27,6 +27,7 @@ LOOPBACK = "127.0.0.1"
 MAX_BATCH = 512            # datagrams decoded per poll before the receiver looks at its stop flag
 RECEIVE_BUFFER = 1 << 21   # bytes of kernel buffer asked for (bounded: a flood is dropped by the kernel)
 HANDSHAKE_TIMEOUT = 3.0
+SUPERSEDE_KEEP = 4         # of one read's datagrams, the newest this many are decoded in full
 
 
 class Source:
@@ -39,6 +40,7 @@ class Source:
         self.sock: socket.socket | None = None
         self.status = "closed"
         self.info: dict = {}
+        self.keep_all = False  # the receiver sets it while recording: decode every frame
 
     @property
     def is_open(self) -> bool:
@@ -82,7 +84,6 @@ class NoiseTailUdpSource(Source):
 
     def __init__(self, host: str = LOOPBACK, port: int = noisetail_format.DEFAULT_PORT):
         super().__init__(host or LOOPBACK, port)
-        self._buffer = bytearray(noisetail_format.MAX_DATAGRAM + 1)
 
     def open(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -101,20 +102,29 @@ class NoiseTailUdpSource(Source):
         sock = self.sock
         if sock is None or not self._readable(sock, timeout):
             return []
-        out = []
-        view = memoryview(self._buffer)
+        datagrams = []
         for _ in range(MAX_BATCH):
             try:
-                size = sock.recv_into(self._buffer)
+                datagrams.append(sock.recv(noisetail_format.MAX_DATAGRAM + 1))
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 if self.sock is None:
                     raise ConnectionError("socket closed") from None
                 continue  # e.g. ICMP errors surfaced on a UDP socket
-            self.packets += 1
+        self.packets += len(datagrams)
+        # Under a burst or a flood only the newest few are decoded in full (unless every frame is
+        # kept): the older ones would be dropped by the newest-wins queue anyway, and decoding them
+        # would take the CPU the solver needs. Their headers still count for loss bookkeeping.
+        full_from = 0 if self.keep_all else max(0, len(datagrams) - SUPERSEDE_KEEP)
+        out = []
+        for i, data in enumerate(datagrams):
             try:
-                out.append(noisetail_format.decode_frame(view[:size]))
+                if i < full_from:
+                    out.append(CloudFrame(points=None, sequence=noisetail_format.peek_sequence(data),
+                                          capture_time=0.0))
+                else:
+                    out.append(noisetail_format.decode_frame(data))
             except PacketError as exc:
                 self._bad(exc)
         return out
@@ -160,6 +170,9 @@ class NoiseTailTcpSource(Source):
                 out.append(noisetail_format.decode_frame(msg))
             except PacketError as exc:
                 self._bad(exc)
+        if self._deframer.error is not None:
+            self._bad(self._deframer.error)
+            self.close()  # the frames before the break are still handed on; the next poll reconnects
         return out
 
 
@@ -271,6 +284,9 @@ class QtmSource(Source):
                                       clock=CLOCK_SOURCE))
             except PacketError as exc:
                 self._bad(exc)
+        if self._deframer.error is not None:
+            self._bad(self._deframer.error)
+            self.close()  # the frames before the break are still handed on; the next poll reconnects
         return out
 
 

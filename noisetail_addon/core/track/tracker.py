@@ -50,7 +50,16 @@ class TrackOptions:
     # (one frame of motion error at >= 60 Hz is a few mm); one predicted by the body carries the
     # body's error on a subject it was not calibrated for (tens of mm), so it gets a wider gate,
     # widened further to ``gate_sigmas`` times the marker's fitted sigma.
-    gate_tracked: float = 0.035
+    gate_tracked: float = 0.05
+    # A marker seen in the previous frame is predicted from the body fitted to all of them plus
+    # its own smoothed offset from its site (observed - body, exponentially averaged with this
+    # weight on the newest): a per-frame jitter of one point then moves its prediction little.
+    # ``trajectory_weight`` mixes in its own constant-velocity trajectory instead (1: only that).
+    # Measured on CMU 01_01 (400 frames, the paper's corruption, no calibration): body + offset
+    # left 376 real points unassigned and 48 mislabeled, the trajectory 1,209 and 108; both
+    # labeled the clean take perfectly.
+    trajectory_weight: float = 0.0
+    offset_smoothing: float = 0.3
     gate_body: float = 0.07
     gate_body_max: float = 0.12
     gate_sigmas: float = 3.0
@@ -231,7 +240,10 @@ class Tracker:
         has_own = np.isfinite(own_motion).all(-1)
         motion = np.where(has_own[..., None], np.nan_to_num(own_motion), body_motion)
         seen = np.isfinite(observed_prev).all(-1)
-        predicted = np.where(seen[..., None], observed_prev, body_prev + np.nan_to_num(offset)) + motion
+        from_body = body_prev + np.nan_to_num(offset) + body_motion
+        w = o.trajectory_weight
+        trajectory = np.nan_to_num(observed_prev) + motion
+        predicted = np.where(seen[..., None], w * trajectory + (1 - w) * from_body, from_body)
         gates = np.where(seen, o.gate_tracked, o.gate_body)
         return predicted, gates
 
@@ -420,28 +432,36 @@ class TrackState:
     rot: np.ndarray  # (B, J, 3, 3)
     trans: np.ndarray  # (B, 3)
     sigma: np.ndarray  # (B, L)
+    offset_smoothing: float = 1.0  # weight of the newest offset (1: the last seen offset)
 
     def take(self, rows) -> "TrackState":
-        return TrackState(*(getattr(self, f)[rows] for f in TrackState.__dataclass_fields__))
+        return TrackState(*(getattr(self, f)[rows] for f in _STATE_ARRAYS), self.offset_smoothing)
 
     def advance(self, rows, observed_now: np.ndarray, frames: "_Frames", frame_rows) -> None:
         """Rows ``rows`` moved on to ``frames``' rows ``frame_rows`` (their result is there)."""
         seen = np.isfinite(observed_now).all(-1)
         body_now = frames.body[frame_rows]
-        self.offset[rows] = np.where(seen[..., None], observed_now - body_now, self.offset[rows])
+        a = self.offset_smoothing
+        new = observed_now - body_now
+        old = self.offset[rows]
+        blended = np.where(np.isfinite(old), (1 - a) * old + a * new, new)
+        self.offset[rows] = np.where(seen[..., None], blended, old)
         self.observed_before[rows], self.observed[rows] = self.observed[rows], observed_now
         self.body_before[rows], self.body[rows] = self.body[rows], body_now
         self.rot[rows], self.trans[rows], self.sigma[rows] = frames.rot[frame_rows], frames.trans[frame_rows], \
             frames.sigma[frame_rows]
 
 
-def start_state(points, frames: "_Frames", rows) -> TrackState:
+_STATE_ARRAYS = ("observed", "observed_before", "body", "body_before", "offset", "rot", "trans", "sigma")
+
+
+def start_state(points, frames: "_Frames", rows, offset_smoothing: float = 1.0) -> TrackState:
     """Tracks starting from ``frames``' rows (solved frames, e.g. seeds) with their points."""
     observed = np.stack([_observed(points[k], frames.assign[r]) for k, r in enumerate(rows)]) if len(rows) else \
         np.zeros((0, frames.assign.shape[1], 3))
     nan = np.full_like(observed, np.nan)
     return TrackState(observed, nan.copy(), frames.body[rows].copy(), nan.copy(), observed - frames.body[rows],
-                      frames.rot[rows].copy(), frames.trans[rows].copy(), frames.sigma[rows].copy())
+                      frames.rot[rows].copy(), frames.trans[rows].copy(), frames.sigma[rows].copy(), offset_smoothing)
 
 
 def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, typical, run_network, names,
@@ -480,7 +500,7 @@ def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typica
     frames it visits in order, state name). ``keep_better``: a frame already labeled keeps its
     old result unless the new one explains more markers (another pass over it)."""
     starts = np.array([t[0] for t in tracks], dtype=np.int64)
-    state = start_state(points[starts], frames, starts)
+    state = start_state(points[starts], frames, starts, tracker.options.offset_smoothing)
     steps = max((len(t[1]) for t in tracks), default=0)
     cooldown = np.zeros(len(tracks), dtype=np.int64)  # frames until a track may ask the network again
     done_count = 0
@@ -609,7 +629,7 @@ class CausalTracker:
         if not out.done[0]:
             self.state = None
         elif self.state is None:
-            self.state = start_state(points[None], out, np.arange(1))
+            self.state = start_state(points[None], out, np.arange(1), tracker.options.offset_smoothing)
         else:
             self.state.advance(np.arange(1), _observed(points, out.assign[0])[None], out, np.arange(1))
         state = str(out.state[0]) if out.done[0] else TRACK_UNUSABLE
