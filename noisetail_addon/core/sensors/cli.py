@@ -194,6 +194,28 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _stream(args) -> int:
+    from .calibrate import SensorCalibration
+    from .capture import open_capture
+    from .fuse import FusionOptions
+    from .source import send_capture
+
+    capture = open_capture(args.capture)
+    calibration = SensorCalibration.load(args.calib)
+    _check_calibration(calibration, capture)
+    host, _, port = args.to.rpartition(":")
+    if not host or not port.isdigit():
+        raise SensorDataError("to", f"expected HOST:PORT, got {args.to!r}")
+    options = FusionOptions(radius=args.radius, min_sensors=args.min_sensors, floor_clip=args.floor_clip)
+    print(f"streaming {capture.path} ({args.sequence}) as NoiseTail UDP to {host}:{port} ...", file=sys.stderr)
+    stats = send_capture(capture, calibration, host, int(port), args.sequence, args.rate, args.loop, args.frames,
+                         options, _extract_options(args, capture))
+    print(f"sent {stats['sent']} frames at {stats['achieved_hz']:.1f} Hz ({stats['late']} late), "
+          f"{stats['points_per_frame']:.1f} points per frame, extraction + fusion "
+          f"{stats['chain_ms_median'] or 0:.2f} ms median per frame")
+    return 0
+
+
 def _add_extract_arguments(parser) -> None:
     parser.add_argument("--threshold", type=float, default=16000.0, help="IR threshold for marker pixels (counts)")
     parser.add_argument("--ring", choices=("inner", "outer", "both"), default="both",
@@ -226,7 +248,8 @@ def add_sensors_parser(commands) -> None:
     sim.add_argument("--fps", type=float, default=30.0)
     sim.add_argument("--wand-seconds", type=float, default=20.0, help="length of the wand capture (10 fps)")
     sim.add_argument("--mode", default="nfov_unbinned", help="nfov_unbinned (640x576) or nfov_binned (320x288)")
-    sim.add_argument("--motion", default="walk", help="'walk' or an AMASS-style .npz (poses, trans[, betas, fps])")
+    sim.add_argument("--motion", default="walk", help="'walk', an AMASS-style .npz (poses, trans[, betas, fps]: a solved "
+                     "take) or a CMU corpus clip (<clip>__<tag>.npz, retargeted with the training package)")
     sim.add_argument("--ghost-rate", type=float, default=0.5, help="multipath ghosts per sensor and frame")
     sim.add_argument("--no-ghosts", action="store_true")
     sim.add_argument("--overwrite", action="store_true")
@@ -255,6 +278,16 @@ def add_sensors_parser(commands) -> None:
     fuse.add_argument("-o", "--output", required=True, help="take to write (.c3d, .trc, .csv, .npz)")
     _add_fuse_arguments(fuse)
     fuse.set_defaults(run=_fuse)
+
+    stream = sub.add_parser("stream", help="run the live chain on a capture and send the clouds to a NoiseTail "
+                                           "receiver (NTLC over UDP; 'stream' commands with source noisetail)")
+    stream.add_argument("capture", help="capture folder")
+    stream.add_argument("--to", default="127.0.0.1:9763", help="receiver HOST:PORT (default 127.0.0.1:9763)")
+    stream.add_argument("--rate", type=float, default=None, help="frames per second (default: the capture's)")
+    stream.add_argument("--loop", action="store_true", help="start over at the end")
+    stream.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    _add_fuse_arguments(stream)
+    stream.set_defaults(run=_stream)
 
     ev = sub.add_parser("evaluate", help="score calibration, extraction and fusion against a simulation's truth")
     ev.add_argument("capture", help="simulated capture folder (with truth.npz)")

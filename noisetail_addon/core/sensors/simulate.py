@@ -30,8 +30,9 @@ the sensors' range. The Γ lies on the floor with its corner at the origin, its 
 along +X and its long edge along +Z, so that the calibrated world frame equals the simulator's
 (``calibrate.gamma_frame``). Motion: ``walk`` (procedural: walking a circle with arm swings
 and reaches) or an AMASS-style ``.npz`` (``poses``, ``trans``, optional ``betas`` and
-``mocap_framerate``/``fps`` - a solved take or a prepared corpus clip) on the free body with a
-marker layout (``cmu41``).
+``mocap_framerate``/``fps`` - a solved take or a prepared corpus clip; a raw clip of the shared
+CMU corpus is retargeted with the training package), moved to the volume centre, on the free
+body with a marker layout (``cmu41``).
 """
 
 from __future__ import annotations
@@ -86,7 +87,8 @@ class SimConfig:
     mode: str = "nfov_unbinned"
     fps: float = 30.0
     seconds: float = 3.0                 # the take
-    motion: str = "walk"                 # 'walk' or an AMASS-style .npz
+    motion: str = "walk"                 # 'walk', an AMASS-style .npz or a corpus clip (load_motion_file)
+    recentre: bool = True                # a file's path is moved to the volume centre
     layout: str = "cmu41"
     body: str = ""                       # '' = the free body
     subject_shape_sigma: float = 0.5     # betas ~ N(0, sigma^2) for the walk
@@ -462,14 +464,37 @@ def walk_motion(num_frames: int, fps: float, centre, radius: float, num_joints: 
     return matrix_to_axis_angle(rot), trans
 
 
-def load_motion_file(path, num_frames: int, fps: float, num_joints: int):
-    """(poses, trans, betas or None) from an AMASS-style .npz, nearest frames at ``fps``."""
+def _retarget_corpus_clip(path: Path, fps: float, body) -> dict:
+    """A clip of the shared CMU corpus (``<clip>__<tag>.npz``: a skeleton's rotations) retargeted
+    onto ``body`` with the training package's retargeter (needs ``training`` importable)."""
+    try:
+        from training.data.retarget import Mapping, retarget
+        from training.data.skeleton import load_corpus_clip, resample_motion
+    except ImportError as exc:
+        raise SensorDataError("motion", f"{path} is a corpus clip (skeleton rotations); retargeting it needs the "
+                                        f"training package ({exc})") from None
+    tag = path.stem.rsplit("__", 1)[-1]
+    try:
+        mapping = Mapping.load(tag)
+    except (OSError, ValueError, KeyError) as exc:
+        raise SensorDataError("motion", f"{path}: no retargeting mapping for tag '{tag}' ({exc})") from None
+    result = retarget(resample_motion(load_corpus_clip(path), fps), mapping, body)
+    return {"poses": result.poses, "trans": result.trans, "fps": np.float64(result.fps)}
+
+
+def load_motion_file(path, num_frames: int, fps: float, num_joints: int, body=None, recentre=None):
+    """(poses, trans, betas or None) from an AMASS-style .npz (``poses``, ``trans``, optional
+    ``betas``, ``mocap_framerate`` or ``fps``: a solved take, a prepared corpus clip) or a raw
+    corpus clip (retargeted), nearest frames at ``fps``. ``recentre`` (x, z): the horizontal
+    centre of the path's bounding box is moved there."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
     except (OSError, ValueError) as exc:
         raise SensorDataError("motion", f"{path}: cannot read as .npz ({exc})") from None
+    if "poses" not in arrays and "rotations" in arrays and "joint_names" in arrays and body is not None:
+        arrays = _retarget_corpus_clip(path, fps, body)
     for key in ("poses", "trans"):
         if key not in arrays:
             raise SensorDataError(f"motion.{key}", f"{path} has no '{key}' array (need poses (F, J, 3) and trans (F, 3))")
@@ -481,7 +506,11 @@ def load_motion_file(path, num_frames: int, fps: float, num_joints: int):
     rate = float(arrays.get("mocap_framerate", arrays.get("fps", fps)))
     source = np.minimum(np.rint(np.arange(num_frames) * rate / fps).astype(int), len(poses) - 1)
     betas = arrays.get("betas")
-    return poses[source], trans[source], None if betas is None else np.asarray(betas, dtype=np.float64).reshape(-1)
+    trans = trans[source]
+    if recentre is not None and len(trans):
+        middle = 0.5 * (trans.min(axis=0) + trans.max(axis=0))
+        trans = trans + np.array([recentre[0] - middle[0], 0.0, recentre[1] - middle[2]])
+    return poses[source], trans, None if betas is None else np.asarray(betas, dtype=np.float64).reshape(-1)
 
 
 @dataclass
@@ -507,9 +536,11 @@ def body_trajectory(config: SimConfig, num_frames: int, rng: np.random.Generator
         poses, trans = walk_motion(num_frames, config.fps, config.volume_centre, config.walk_radius,
                                    body.num_joints, body.joint_names, rng)
     else:
-        poses, trans, file_betas = load_motion_file(config.motion, num_frames, config.fps, body.num_joints)
+        centre = config.volume_centre
+        poses, trans, file_betas = load_motion_file(config.motion, num_frames, config.fps, body.num_joints, body,
+                                                    (centre[0], centre[2]) if config.recentre else None)
+        betas = np.zeros(body.num_betas)  # the file's subject (or the mean body it was retargeted to)
         if file_betas is not None:
-            betas = np.zeros(body.num_betas)
             betas[:min(len(file_betas), body.num_betas)] = file_betas[:body.num_betas]
     markers, normals, joints = [], [], []
     for start in range(0, num_frames, 256):
@@ -518,8 +549,15 @@ def body_trajectory(config: SimConfig, num_frames: int, rng: np.random.Generator
         markers.append(result.markers)
         normals.append(result.normals)
         joints.append(result.body.joints)
-    return BodyTrajectory(np.concatenate(markers), np.concatenate(normals), np.concatenate(joints),
-                          list(layout.landmark_labels[:layout.num_markers]), list(body.joint_names))
+    markers, normals, joints = np.concatenate(markers), np.concatenate(normals), np.concatenate(joints)
+    if config.motion == "walk":
+        # The procedural gait does not plant its feet: lift each frame so that no marker is
+        # below its own radius above the floor.
+        lift = np.maximum(0.0, config.marker_radius + 0.005 - markers[..., 1].min(axis=1))
+        markers[..., 1] += lift[:, None]
+        joints[..., 1] += lift[:, None]
+    return BodyTrajectory(markers, normals, joints, list(layout.landmark_labels[:layout.num_markers]),
+                          list(body.joint_names))
 
 
 def wand_path(config: SimConfig, num_frames: int, rng: np.random.Generator) -> np.ndarray:

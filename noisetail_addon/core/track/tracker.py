@@ -74,7 +74,8 @@ class TrackOptions:
     hold_residual: float = 0.03
     # A track that lost hold asks the network again at most once per this many seconds (the
     # network and a cold fit cost tens of frames' tracking; between tries, tracking goes on).
-    reacquire_interval_s: float = 0.1
+    reacquire_interval_s: float = 0.25
+    incomplete_markers: int = 3  # this many markers and points both left over also ask the network
     # A frame's score is its number of assigned markers the fitted body explains within this
     # radius: a mislabeled point is far from the body fitted to the others (its sigma grows, the
     # body stays), so between two passes the one with fewer wrong labels scores higher.
@@ -141,6 +142,7 @@ class _Frames:
         self.visible = np.zeros(num_frames, dtype=np.int64)  # observed points in the frame
         self.done = np.zeros(num_frames, dtype=bool)
         self.state = np.full(num_frames, state, dtype=object)
+        self.tried = np.zeros(num_frames, dtype=bool)  # the network was asked for this frame (a step's output)
 
     def count(self, idx=slice(None)):
         return (self.assign[idx] >= 0).sum(-1)
@@ -261,37 +263,42 @@ class Tracker:
 
     def seed_frames(self, points, network_targets, network_sigma, betas, frames: _Frames, idx):
         """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds,
-        from two starting hypotheses per frame: the network's body and that body turned half
-        a turn about its own vertical axis. A marker cloud is nearly front/back symmetric and the
-        network sometimes faces the body the wrong way; a turned body then labels every marker
-        as its mirror partner and still explains the cloud, so both are tried and the one that
-        explains more of the recorded points is kept."""
+        from three starting bodies per frame, keeping the one that explains most recorded points:
+        - the body fitted to the network's landmarks;
+        - that body turned half a turn about its own vertical axis: a marker cloud is nearly
+          front/back symmetric and the network sometimes faces the body the wrong way (a turned
+          body labels every marker as its mirror partner and still explains the cloud);
+        - the rest pose (a T-pose) rigidly aligned to the network's landmarks: every take opens
+          in a calibration pose, where a weak network is worst (arms bent at the face where the
+          actor holds them out) but its torso is right."""
         chunk = self.options.chunk
         count = len(idx)
-        hypotheses = _Frames(2 * count, self.num_markers, self.num_landmarks, frames.rot.shape[1], frames.state[idx[0]]
-                             if count else TRACK_SEED)
-        hypotheses.state[:count] = frames.state[idx]
-        hypotheses.state[count:] = frames.state[idx]
-        rows_all = np.arange(2 * count)
-        gates = np.full((2 * count, self.num_markers), self.options.gate_body)
+        num_hypotheses = 3
+        hypotheses = _Frames(num_hypotheses * count, self.num_markers, self.num_landmarks, frames.rot.shape[1])
+        hypotheses.state[:] = np.tile(frames.state[idx], num_hypotheses)
+        rows_all = np.arange(num_hypotheses * count)
+        gates = np.full((num_hypotheses * count, self.num_markers), self.options.gate_body)
         for start in range(0, count, chunk):
             sl = slice(start, start + chunk)
             fit = self.fitter.fit(network_targets[sl], betas=betas, options=self.seed_fit,
                                   sigma_seed=None if network_sigma is None else network_sigma[sl])
             turned = fit.rot_local.copy()
             turned[:, 0] = _half_turn_about(fit.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ fit.rot_local[:, 0]
-            for offset, rot in ((0, fit.rot_local), (count, turned)):
-                rows = np.arange(start, min(start + chunk, count)) + offset
-                hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, fit.trans, fit.sigma
-                hypotheses.body[rows] = self.body_markers(betas, rot, fit.trans)
+            rest_rot, rest_trans = self.fitter.initial_alignment(network_targets[sl], np.broadcast_to(
+                self.fitter.body._betas(betas), (len(fit.trans), self.fitter.num_betas)))
+            starts = ((fit.rot_local, fit.trans), (turned, fit.trans), (rest_rot, rest_trans))
+            for h, (rot, trans) in enumerate(starts):
+                rows = np.arange(start, min(start + chunk, count)) + h * count
+                hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, trans, fit.sigma
+                hypotheses.body[rows] = self.body_markers(betas, rot, trans)
                 gates[rows] = [self.body_gate(s_) for s_ in fit.sigma]
-        both_points = np.concatenate([points, points])
+        all_points = np.concatenate([points] * num_hypotheses)
         for _ in range(self.options.seed_rounds):
-            self.associate_batch(hypotheses.body, gates, both_points, hypotheses, rows_all)
-            self.fit_assigned(both_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), self.refit)
+            self.associate_batch(hypotheses.body, gates, all_points, hypotheses, rows_all)
+            self.fit_assigned(all_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), self.refit)
             gates = np.stack([self.body_gate(s_) for s_ in hypotheses.sigma])
-        score = self.score(hypotheses) - np.clip(hypotheses.residual, 0, 1)
-        pick = np.where(score[count:] > score[:count], np.arange(count) + count, np.arange(count))
+        score = (self.score(hypotheses) - np.clip(hypotheses.residual, 0, 1)).reshape(num_hypotheses, count)
+        pick = np.argmax(score, axis=0) * count + np.arange(count)
         for name in _FIELDS:
             getattr(frames, name)[idx] = getattr(hypotheses, name)[pick]
 
@@ -480,9 +487,16 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     local = np.arange(batch)
     tracker.associate_batch(predicted, gates, points_now, out, local)
     tracker.fit_assigned(points_now, out, local, betas, (state.rot, state.trans), tracker.track_fit)
-    lost_mask = ~tracker.holds(out, local, typical)
+    # The network is asked where tracking lost hold, and where markers and recorded points are
+    # both left over: a limb lost at a take's start (the network's bad T-pose) leaves its markers
+    # unassigned while the frame still holds on the rest.
+    leftover_points = out.visible - out.count()
+    leftover_markers = num_markers - out.count()
+    incomplete = np.minimum(leftover_points, leftover_markers) >= tracker.options.incomplete_markers
+    lost_mask = ~tracker.holds(out, local, typical) | incomplete
     if may_reacquire is not None:
         lost_mask &= may_reacquire
+    out.tried = lost_mask & (run_network is not None)
     lost = np.flatnonzero(lost_mask)
     if len(lost) and run_network is not None:  # re-acquire: the network, then seed-style association
         targets, sigma = run_network(lost)
@@ -512,8 +526,7 @@ def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typica
         out = _step(tracker, points[idx], state.take(active), betas, typical,
                     lambda rows: run_network(idx[rows]), names, may_reacquire=may)
         # A try that did not beat tracking waits ``interval`` frames before the next.
-        reacquired = out.state == TRACK_REACQUIRED
-        failed = may & ~reacquired & ~tracker.holds(out, np.arange(len(idx)), typical)
+        failed = out.tried & (out.state != TRACK_REACQUIRED)
         cooldown[active] = np.where(failed, interval, cooldown[active] - 1)
         local = np.arange(len(idx))
         write = np.ones(len(idx), dtype=bool)
@@ -555,6 +568,10 @@ def _result(frames: _Frames, betas, typical, network_frames, timings, radius: fl
                        int(typical), int(network_frames), timings)
 
 
+TYPICAL_WARMUP_FRAMES = 30
+TYPICAL_WINDOW_FRAMES = 600
+
+
 @dataclass
 class CausalFrame:
     """One live frame's labeling and body."""
@@ -578,7 +595,7 @@ class CausalTracker:
     The first frame, and any frame after tracking lost hold, is acquired through ``network``
     (one frame's cloud -> landmark targets (1, L, 3) and sigma (1, L) or None); the others are
     predicted from the frames before them. ``typical``: the number of markers a frame of this
-    subject assigns (held frames' median, learned as it runs when not given); ``fps``: the stream's
+    subject assigns (learned as it runs when not given, see ``typical``); ``fps``: the stream's
     rate (paces re-acquisition tries)."""
 
     def __init__(self, tracker: Tracker, betas, network=None, typical: int | None = None, fps: float = 120.0):
@@ -586,7 +603,7 @@ class CausalTracker:
         self.betas = np.asarray(betas, dtype=np.float64)
         self.fixed_typical = typical
         self.state: TrackState | None = None
-        self.counts: list[int] = []  # assigned markers of the frames that held
+        self.counts: list[int] = []  # assigned markers of every solved frame
         self.interval = max(1, int(round(tracker.options.reacquire_interval_s * fps)))
         self.cooldown = 0
 
@@ -594,9 +611,13 @@ class CausalTracker:
     def typical(self) -> int:
         if self.fixed_typical is not None:
             return self.fixed_typical
-        if not self.counts:
-            return 1
-        return max(1, int(np.median(self.counts[-600:])))
+        # Until enough frames are seen, expect every layout marker (min'ed with what a frame
+        # records): a wrong start then fails to hold and is re-acquired, where a typical learned
+        # from its own frames would keep it. Then the 90th percentile of recent frames' counts
+        # (a marker set smaller than the layout's is not held to the layout).
+        if len(self.counts) < TYPICAL_WARMUP_FRAMES:
+            return self.tracker.num_markers
+        return max(1, int(np.percentile(self.counts[-TYPICAL_WINDOW_FRAMES:], 90)))
 
     def reset(self) -> None:
         self.state = None
@@ -620,11 +641,11 @@ class CausalTracker:
             may = np.array([self.cooldown <= 0])
             out = _step(tracker, points[None], self.state, self.betas, self.typical, network, [TRACK_FORWARD],
                         may_reacquire=may)
-            failed = may[0] and out.state[0] != TRACK_REACQUIRED and not tracker.holds(out, np.arange(1), self.typical)[0]
+            failed = bool(out.tried[0]) and out.state[0] != TRACK_REACQUIRED
             self.cooldown = self.interval if failed else self.cooldown - 1
         count = int(out.count()[0])
         holds = bool(tracker.holds(out, np.arange(1), self.typical)[0]) if out.done[0] else False
-        if holds:
+        if out.done[0]:
             self.counts.append(count)
         if not out.done[0]:
             self.state = None
