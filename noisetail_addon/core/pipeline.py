@@ -86,6 +86,7 @@ class SolveOptions:
     # labeling with another subject's placement is right for most markers; the calibration on
     # its confident frames moves the rest toward where this subject wears them.
     calibration_passes: int = 2
+    calibration_window_s: float = 30.0  # the opening seconds the calibration learns from (0: the whole take)
     # Fit the network's joint landmarks too, beside the recorded markers (the network then runs on
     # every frame). Off: measured on CMU 01_01 it does not help once markers are labeled (README).
     network_joints: bool = False
@@ -436,20 +437,39 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
         targets, sigma, _ = model_landmarks(model, points[idx], np.ones(len(idx), bool), opts.inference_batch, layout)
         return targets, sigma
 
-    tracker = Tracker(fitter, TrackOptions(**(opts.track_options or {})))
-    t0 = time.perf_counter()
-    tracked = track_take(points, usable, take.fps, tracker, network, betas=opts.betas, progress=progress, cancel=cancel)
-    timings.update({f"track_{k}": v for k, v in tracked.timings.items()})
-    timings["track_total_s"] = time.perf_counter() - t0
+    track_options = TrackOptions(**(opts.track_options or {}))
+    # Calibration learns from the take's opening stretch (a take opens with the subject's
+    # calibration and range-of-motion poses); the whole take is then labeled once with the
+    # subject's placement. A take no longer than the stretch is labeled whole every pass.
+    window = take.num_frames
+    if opts.calibrate and opts.calibration_window_s > 0:
+        window = min(take.num_frames, max(1, int(round(opts.calibration_window_s * take.fps))))
     calibration = None
-    for _ in range(opts.calibration_passes if opts.calibrate else 0):
+    betas = opts.betas
+    passes = opts.calibration_passes if opts.calibrate else 0
+    for index in range(passes + 1):
+        final = index == passes
+        span = take.num_frames if final else window
         if cancel is not None and cancel.is_set():
             break
         t0 = time.perf_counter()
-        calibrated = _calibrate_subject(take, tracked, body, layout, opts)
+        tracker = Tracker(fitter, track_options)
+        tracked_span = track_take(points[:span], usable[:span], take.fps, tracker, network, betas=betas,
+                                  progress=progress if final else None, cancel=cancel)
+        for k, v in tracked_span.timings.items():
+            timings[f"track_{k}"] = timings.get(f"track_{k}", 0.0) + v
+        timings["track_total_s"] = timings.get("track_total_s", 0.0) + time.perf_counter() - t0
+        tracked = tracked_span
+        if final:
+            break
+        t0 = time.perf_counter()
+        calibrated = _calibrate_subject(take.subset(slice(0, span)), tracked, body, layout, opts)
         timings["calibrate_s"] = timings.get("calibrate_s", 0.0) + time.perf_counter() - t0
         if calibrated is None:
-            break
+            if span == take.num_frames:  # the whole take is labeled already
+                break
+            passes = index  # label the whole take once, with what was learned so far
+            continue
         layout, betas, summary = calibrated
         # Markers tracking never assigned: look for them among the leftover points.
         from .track.discover import discover_markers
@@ -457,15 +477,9 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
         layout, summary["discovered"] = discover_markers(body, layout, betas, tracked.rot[confident],
                                                          tracked.trans[confident], points[confident],
                                                          tracked.point_of_marker[confident])
+        summary["window_frames"] = int(span)
         fitter = _make_fitter(body, layout, opts)
         calibration = _Calibration(betas, summary)
-        # Label again with the subject's placement and shape.
-        t0 = time.perf_counter()
-        tracker = Tracker(fitter, TrackOptions(**(opts.track_options or {})))
-        tracked = track_take(points, usable, take.fps, tracker, network, betas=betas, cancel=cancel)
-        timings["relabel_s"] = timings.get("relabel_s", 0.0) + time.perf_counter() - t0
-        for k, v in tracked.timings.items():
-            timings[f"track_{k}"] = timings.get(f"track_{k}", 0.0) + v
     return tracked, layout, fitter, calibration
 
 

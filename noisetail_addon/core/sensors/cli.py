@@ -33,6 +33,18 @@ def _progress(quiet: bool):
     return report
 
 
+def preview_image(ir: np.ndarray, depth: np.ndarray, step: int = 1) -> np.ndarray:
+    """(H', W', 3) uint8: per sensor a row of [IR (log scale) | depth (near bright, none black)]."""
+    rows = []
+    for k in range(ir.shape[0]):
+        a = np.log1p(ir[k].astype(np.float64)) / np.log(65536.0)
+        d = depth[k].astype(np.float64)
+        b = np.where(d > 0, 1.0 - (d - 500.0) / 4000.0, 0.0)
+        rows.append(np.concatenate([a, np.clip(b, 0.05, 1.0) * (d > 0)], axis=1)[::step, ::step])
+    grey = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
 def _simulate(args) -> int:
     from .simulate import SimConfig, simulate_capture
 
@@ -44,6 +56,12 @@ def _simulate(args) -> int:
     start = time.perf_counter()
     summary = simulate_capture(out, config, seed=args.seed, wand=args.wand, floor=args.wand,
                                progress=_progress(args.quiet))
+    if args.preview:
+        from ..preview import write_png
+        from .capture import open_capture
+
+        ir, depth, _ = open_capture(out).read_frame("take", 0)
+        write_png(args.preview, preview_image(ir, depth, 2 if ir.shape[2] > 400 else 1))
     seqs = ", ".join(f"{name} {info['frames']} frames" for name, info in summary["sequences"].items())
     print(f"wrote {out}: {args.sensors} sensors ({args.mode}), {seqs}; truth.npz; {time.perf_counter() - start:.1f} s")
     return 0
@@ -184,7 +202,9 @@ def _evaluate(args) -> int:
     }
     cal, fus = report["calibration"], report["fused"]
     print(f"calibration: rotation {cal['rotation_deg_mean']:.3f} deg mean ({cal['rotation_deg_max']:.3f} max), "
-          f"translation {cal['translation_mm_mean']:.1f} mm mean ({cal['translation_mm_max']:.1f} max)")
+          f"translation {cal['translation_mm_mean']:.1f} mm mean ({cal['translation_mm_max']:.1f} max); between sensors "
+          f"{max(v['rotation_deg'] for v in cal['pairs'].values()):.3f} deg, "
+          f"{max(v['translation_mm'] for v in cal['pairs'].values()):.1f} mm max; gravity tilt {cal['gravity_tilt_deg']:.3f} deg")
     print(f"fused: recall {100 * fus['recall_all']:.1f} % of all markers, {100 * fus['recall_seen']:.1f} % of seen; "
           f"precision {100 * fus['precision']:.1f} % (ghosts {100 * fus['ghost_share']:.1f} %, duplicates "
           f"{100 * fus['duplicate_share']:.1f} %); error median {fus['error_mm'].get('median', float('nan')):.1f} mm, "
@@ -248,12 +268,13 @@ def add_sensors_parser(commands) -> None:
     sim.add_argument("--fps", type=float, default=30.0)
     sim.add_argument("--wand-seconds", type=float, default=20.0, help="length of the wand capture (10 fps)")
     sim.add_argument("--mode", default="nfov_unbinned", help="nfov_unbinned (640x576) or nfov_binned (320x288)")
-    sim.add_argument("--motion", default="walk", help="'walk', an AMASS-style .npz (poses, trans[, betas, fps]: a solved "
-                     "take) or a CMU corpus clip (<clip>__<tag>.npz, retargeted with the training package)")
+    sim.add_argument("--motion", default="walk", help="'walk' or an AMASS-style .npz (poses, trans[, betas, fps]): a "
+                     "solved take, a clip from 'python -m training.data prepare'")
     sim.add_argument("--ghost-rate", type=float, default=0.5, help="multipath ghosts per sensor and frame")
     sim.add_argument("--no-ghosts", action="store_true")
     sim.add_argument("--overwrite", action="store_true")
     sim.add_argument("--quiet", action="store_true")
+    sim.add_argument("--preview", default=None, help="PNG of the take's first frame (IR | depth per sensor)")
     sim.add_argument("-o", "--output", required=True, help="capture folder to write")
     sim.set_defaults(run=_simulate)
 

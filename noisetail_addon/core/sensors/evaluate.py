@@ -2,7 +2,8 @@
 
 * Calibration: per sensor, the rotation (degrees) and optical-centre (mm) error of the
   calibrated ``world_from_sensor`` against the truth (the simulator's world is the Γ's, so no
-  alignment is needed), and the gauge-free error of every pair's relative pose.
+  alignment is needed), the gauge-free error of every pair's relative pose, and the tilt of the
+  estimated up direction (gravity).
 * Markers: per frame, fused points are matched one-to-one to the true marker centres
   (Hungarian, gated at ``gate``). Recall over all markers and over the markers bright enough for
   at least one sensor; precision over fused points; the unmatched points split into ghosts
@@ -61,6 +62,11 @@ def calibration_errors(calibration: SensorCalibration, world_from_sensor_true: n
             out["pairs"][f"{calibration.names[a]}-{calibration.names[b]}"] = {
                 "rotation_deg": rotation_angle_deg(est.rotation, tru.rotation),
                 "translation_mm": float(1000 * np.linalg.norm(est.translation - tru.translation))}
+    # Gravity: the world's up seen from the reference sensor, estimated vs true (tilt only; the
+    # rest of the rotation error is a turn about the vertical).
+    up_est = calibration.world_from_sensor[0].rotation.T @ np.array([0.0, 1.0, 0.0])
+    up_true = truth[0].rotation.T @ np.array([0.0, 1.0, 0.0])
+    out["gravity_tilt_deg"] = float(np.degrees(np.arccos(np.clip(up_est @ up_true, -1.0, 1.0))))
     rot = [v["rotation_deg"] for v in out["sensors"].values()]
     trans = [v["translation_mm"] for v in out["sensors"].values()]
     out["rotation_deg_mean"], out["rotation_deg_max"] = float(np.mean(rot)), float(np.max(rot))

@@ -12,7 +12,10 @@ without hardware, with the failure modes that make low-cost marker capture noisy
   the amplitude-weighted mean of the two ranges (flying pixels, ``flying_fraction`` of the
   silhouette, random coverage). A pixel in a marker's bloom measures the phase of the sum of
   the bloom's and the surface's returns (phasors at ``modulation_hz``, unwrapped next to the
-  stronger one): close to the marker where the bloom dominates, biased where it fades.
+  stronger one): close to the marker where the bloom dominates, biased where it fades; and a
+  share ``contour_flying`` of the bloom pixels where it neither dominates nor fades reads the
+  amplitude-weighted mean instead (phase unwrapping settling between the two returns): flying
+  pixels in the markers' contours, worst for a marker seen against a far background.
 * Saturation: where a marker saturates the IR image the depth is invalid (0), as on the
   device; around it the marker's bloom (an exponential halo, ``halo_px``) dominates the return
   and carries the marker's depth - only approximately: stray light in the optics gives each
@@ -30,9 +33,8 @@ the sensors' range. The Γ lies on the floor with its corner at the origin, its 
 along +X and its long edge along +Z, so that the calibrated world frame equals the simulator's
 (``calibrate.gamma_frame``). Motion: ``walk`` (procedural: walking a circle with arm swings
 and reaches) or an AMASS-style ``.npz`` (``poses``, ``trans``, optional ``betas`` and
-``mocap_framerate``/``fps`` - a solved take or a prepared corpus clip; a raw clip of the shared
-CMU corpus is retargeted with the training package), moved to the volume centre, on the free
-body with a marker layout (``cmu41``).
+``mocap_framerate``/``fps`` - a solved take or a corpus clip prepared by ``training.data``),
+moved to the volume centre, on the free body with a marker layout (``cmu41``).
 """
 
 from __future__ import annotations
@@ -87,7 +89,7 @@ class SimConfig:
     mode: str = "nfov_unbinned"
     fps: float = 30.0
     seconds: float = 3.0                 # the take
-    motion: str = "walk"                 # 'walk', an AMASS-style .npz or a corpus clip (load_motion_file)
+    motion: str = "walk"                 # 'walk' or an AMASS-style .npz (load_motion_file)
     recentre: bool = True                # a file's path is moved to the volume centre
     layout: str = "cmu41"
     body: str = ""                       # '' = the free body
@@ -114,6 +116,7 @@ class SimConfig:
     grazing_deg: tuple = (60.0, 85.0)    # return fades from 1 to 0 between these angles
     occlusion_margin: float = 0.03       # m, the last stretch of a line of sight not tested
     flying_fraction: float = 0.7         # silhouette pixels that mix body and background
+    contour_flying: float = 0.3          # bloom pixels whose range settles between marker and surface
     ghost_rate: float = 0.5              # multipath ghosts per sensor and frame (Poisson)
     mirror_share: float = 0.6            # of them floor reflections; the rest glints
     dropout: float = 0.02                # random marker drop-outs per sensor and frame
@@ -396,7 +399,16 @@ class SensorRenderer:
             uniq, inv = np.unique(ids, return_inverse=True)
             a_sum = np.bincount(inv, weights)
             r_mean = np.bincount(inv, weights * ranges) / a_sum
-            rng_range[uniq] = self._mix(a_sum, r_mean, amp[uniq], rng_range[uniq])
+            mixed = self._mix(a_sum, r_mean, amp[uniq], rng_range[uniq])
+            if config.contour_flying > 0:
+                # Where the bloom is strong but not overwhelming, the multi-frequency phase
+                # unwrapping sometimes settles between the two returns: flying pixels around
+                # markers, the outliers the paper's MAD test removes.
+                share = a_sum / (a_sum + amp[uniq])
+                fly = (share > 0.3) & (share < 0.97) & (self.rng.random(len(uniq)) < config.contour_flying)
+                linear = share * r_mean + (1.0 - share) * rng_range[uniq]
+                mixed = np.where(fly, linear, mixed)
+            rng_range[uniq] = mixed
             amp[uniq] = amp[uniq] + a_sum
 
         # Sensor response: systematic error, noise, saturation, range limits, quantisation
@@ -464,37 +476,17 @@ def walk_motion(num_frames: int, fps: float, centre, radius: float, num_joints: 
     return matrix_to_axis_angle(rot), trans
 
 
-def _retarget_corpus_clip(path: Path, fps: float, body) -> dict:
-    """A clip of the shared CMU corpus (``<clip>__<tag>.npz``: a skeleton's rotations) retargeted
-    onto ``body`` with the training package's retargeter (needs ``training`` importable)."""
-    try:
-        from training.data.retarget import Mapping, retarget
-        from training.data.skeleton import load_corpus_clip, resample_motion
-    except ImportError as exc:
-        raise SensorDataError("motion", f"{path} is a corpus clip (skeleton rotations); retargeting it needs the "
-                                        f"training package ({exc})") from None
-    tag = path.stem.rsplit("__", 1)[-1]
-    try:
-        mapping = Mapping.load(tag)
-    except (OSError, ValueError, KeyError) as exc:
-        raise SensorDataError("motion", f"{path}: no retargeting mapping for tag '{tag}' ({exc})") from None
-    result = retarget(resample_motion(load_corpus_clip(path), fps), mapping, body)
-    return {"poses": result.poses, "trans": result.trans, "fps": np.float64(result.fps)}
-
-
-def load_motion_file(path, num_frames: int, fps: float, num_joints: int, body=None, recentre=None):
+def load_motion_file(path, num_frames: int, fps: float, num_joints: int, recentre=None):
     """(poses, trans, betas or None) from an AMASS-style .npz (``poses``, ``trans``, optional
-    ``betas``, ``mocap_framerate`` or ``fps``: a solved take, a prepared corpus clip) or a raw
-    corpus clip (retargeted), nearest frames at ``fps``. ``recentre`` (x, z): the horizontal
-    centre of the path's bounding box is moved there."""
+    ``betas``, ``mocap_framerate`` or ``fps``: a solved take, a clip prepared by
+    ``python -m training.data prepare``), nearest frames at ``fps``. ``recentre`` (x, z): the
+    horizontal centre of the path's bounding box is moved there."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
     except (OSError, ValueError) as exc:
         raise SensorDataError("motion", f"{path}: cannot read as .npz ({exc})") from None
-    if "poses" not in arrays and "rotations" in arrays and "joint_names" in arrays and body is not None:
-        arrays = _retarget_corpus_clip(path, fps, body)
     for key in ("poses", "trans"):
         if key not in arrays:
             raise SensorDataError(f"motion.{key}", f"{path} has no '{key}' array (need poses (F, J, 3) and trans (F, 3))")
@@ -537,7 +529,7 @@ def body_trajectory(config: SimConfig, num_frames: int, rng: np.random.Generator
                                    body.num_joints, body.joint_names, rng)
     else:
         centre = config.volume_centre
-        poses, trans, file_betas = load_motion_file(config.motion, num_frames, config.fps, body.num_joints, body,
+        poses, trans, file_betas = load_motion_file(config.motion, num_frames, config.fps, body.num_joints,
                                                     (centre[0], centre[2]) if config.recentre else None)
         betas = np.zeros(body.num_betas)  # the file's subject (or the mean body it was retargeted to)
         if file_betas is not None:

@@ -52,7 +52,7 @@ ACQUIRED_STATES = ("seed", "reacquired")
 class LiveOptions:
     queue_size: int = 32                 # frames the receiver holds for the solver (newest wins past it)
     bridge_step_s: float = 0.025         # after a stall, bridge the gap with frames this far apart ...
-    bridge_frames: int = 8               # ... at most this many (1: strict newest-wins)
+    bridge_frames: int = 4               # ... at most this many (1: strict newest-wins)
     budget_ms: float | None = None       # per frame; None: the source's frame period (8.3 ms until known)
     max_iterations: int = 2              # warm noise-aware iterations per tracked frame, at most
     smoothing: bool = False              # One-Euro on the published pose
@@ -88,13 +88,32 @@ class LivePose:
     iterations: int
 
 
-def default_tracker_factory(model_path=None, body=None, layout=None, betas=None):
+# Acquisition budget for live use: the tracking solve's seed (a cold fit from the network's
+# landmarks, then associate -> refit rounds, from two facing hypotheses) with fewer iterations.
+# Measured on the example take (20 acquisitions, each followed by 20 tracked frames): 87 ms per
+# acquisition instead of 151 ms, every seed held and every following frame tracked with both.
+# A re-acquisition stalls the solver, and a stall is what loses the next frames; so it pays.
+LIVE_SEED = {"seed_stage1": 12, "seed_stage2": 6, "seed_rounds": 2, "refit_stage1": 2, "refit_stage2": 3}
+
+
+def live_track_options(tracker) -> None:
+    """Give a CausalTracker's step the live acquisition budget (``LIVE_SEED``), in place."""
+    from ..track import Tracker
+
+    inner = tracker.tracker
+    tracker.tracker = Tracker(inner.fitter, replace(inner.options, **LIVE_SEED))
+
+
+def default_tracker_factory(model_path=None, body=None, layout=None, betas=None, fast_acquire: bool = True):
     """A factory building ``core.pipeline.live_tracker`` with the shipped (or given) model."""
 
     def build():
         from ..pipeline import live_tracker, open_landmark_model
 
-        return live_tracker(open_landmark_model(model_path), body=body, layout=layout, betas=betas)
+        tracker = live_tracker(open_landmark_model(model_path), body=body, layout=layout, betas=betas)
+        if fast_acquire:
+            live_track_options(tracker)
+        return tracker
 
     return build
 
@@ -174,8 +193,8 @@ class LiveSolver:
                 if frames:
                     picks = self._pick(frames)
                     self.queue.skipped += len(frames) - len(picks)
-                    for frame in picks:
-                        self._solve_frame(frame)
+                    for i, frame in enumerate(picks):
+                        self._solve_frame(frame, publish=i == len(picks) - 1)
                 self.cpu_s = time.thread_time() - cpu0
         except Exception as exc:  # noqa: BLE001 - the loop's owner reads .error; nothing is raised into it
             self.error = f"{type(exc).__name__}: {exc}"
@@ -229,7 +248,9 @@ class LiveSolver:
             if self._smoother is not None:
                 self._smoother.reset()
 
-    def _solve_frame(self, frame: CloudFrame) -> None:
+    def _solve_frame(self, frame: CloudFrame, publish: bool = True) -> None:
+        """Track one frame; ``publish``: make it the newest pose (bridging frames before the
+        newest are solved for the track's sake and recorded, not shown)."""
         o = self.options
         if self._last_capture is not None and frame.capture_time > self._last_capture:
             step = frame.capture_time - self._last_capture
@@ -272,9 +293,13 @@ class LiveSolver:
                         rot=rot, poses=poses, trans=np.asarray(trans, dtype=np.float64), points=frame.points,
                         body_markers=out.body_markers, point_of_marker=out.point_of_marker, state=out.state,
                         holds=out.holds, iterations=self.iterations)
-        self.latest = pose
         if o.record_poses:
             self.poses.append(pose)
+        if not publish:
+            self.counts["bridge_solves"] += 1
+            return
+        self.counts["published"] += 1
+        self.latest = pose
         self._recent.append((ready, latency, solve_s))
         self._latency.append(latency)
         self._solve.append(solve_s)
@@ -366,7 +391,7 @@ class LiveSolver:
         return {
             "state": state, "source": self.receiver.source.describe(), "source_status": self.receiver.source.status,
             "error": self.error or rx.error, "received": rx.frames, "received_hz": received_hz,
-            "solved": self.counts["solved"], "rate_hz": rate,
+            "solved": self.counts["solved"], "published": self.counts["published"], "rate_hz": rate,
             "dropped": self.queue.dropped + self.queue.skipped + rx.lost + rx.superseded,
             "queue_dropped": self.queue.dropped, "skipped": self.queue.skipped, "lost": rx.lost,
             "superseded": rx.superseded,
