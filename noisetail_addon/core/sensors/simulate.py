@@ -604,7 +604,8 @@ class Simulator:
     def intrinsics(self) -> list[Intrinsics]:
         return [sensor.intrinsics for sensor in self.rig]
 
-    def _visible(self, k: int, points: np.ndarray, normals, capsules_world) -> tuple[np.ndarray, np.ndarray]:
+    def _visible(self, k: int, points: np.ndarray, normals, capsules_world,
+                 dropout: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(drawn mask, peak IR) of points in sensor k."""
         config = self.config
         sensor = self.rig[k]
@@ -621,7 +622,8 @@ class Simulator:
         clear = np.ones(len(points), dtype=bool)
         if capsules_world is not None:
             clear = line_of_sight(eye, points, *capsules_world, margin=config.occlusion_margin)
-        drawn = in_view & clear & (factor > 0) & (self.rng.random(len(points)) >= config.dropout)
+        dropout = config.dropout if dropout is None else dropout
+        drawn = in_view & clear & (factor > 0) & (self.rng.random(len(points)) >= dropout)
         reflectivity = self.rng.uniform(0.7, 1.3, len(points))
         peak = np.where(drawn, config.marker_gain * reflectivity * factor / np.maximum(dist, 0.1) ** 2, 0.0)
         return drawn, peak
@@ -636,44 +638,38 @@ class Simulator:
             caps_world = (a[0], b[0], r)
         irs, depths, drawn_all, peaks = [], [], [], []
         ghost_pos, ghost_sensor, ghost_kind = [], [], []
-        saved_dropout = config.dropout
-        if dropout is not None:
-            config.dropout = dropout
-        try:
-            for k, renderer in enumerate(self.renderers):
-                drawn, peak = self._visible(k, points, normals, caps_world)
-                cam = renderer.camera_from_world.apply(points[drawn])
-                radius = np.full(len(cam), config.marker_radius)
-                stray = self.rng.normal(0.0, config.halo_bias, len(cam)) if config.halo_bias > 0 else 0.0
-                emit_cam, emit_r, emit_peak = [cam], [radius], [peak[drawn]]
-                emit_range = [np.linalg.norm(cam, axis=1) - radius + stray]
-                if ghosts and config.ghost_rate > 0:
-                    for pos, kind, amp in self._ghosts(k, points[drawn], caps_world):
-                        gcam = renderer.camera_from_world.apply(pos[None])
-                        guv = renderer.sensor.intrinsics.project(gcam)[0]
-                        if not (gcam[0, 2] > 0.2 and 0 <= guv[0] < renderer.shape[1] and 0 <= guv[1] < renderer.shape[0]):
-                            continue
-                        rad = config.marker_radius * self.rng.uniform(0.4, 1.0)
-                        emit_cam.append(gcam)
-                        emit_r.append(np.array([rad]))
-                        emit_peak.append(np.array([amp]))
-                        emit_range.append(np.linalg.norm(gcam, axis=1) - (rad if kind == 0 else 0.0))
-                        ghost_pos.append(pos)
-                        ghost_sensor.append(k)
-                        ghost_kind.append(kind)
-                emitters = Emitter(np.concatenate(emit_cam), np.concatenate(emit_r), np.concatenate(emit_peak),
-                                   np.concatenate(emit_range))
-                caps_cam = None
-                if caps_world is not None:
-                    inv = renderer.camera_from_world
-                    caps_cam = (inv.apply(caps_world[0]), inv.apply(caps_world[1]), caps_world[2])
-                ir, depth = renderer.render(emitters, caps_cam)
-                irs.append(ir)
-                depths.append(depth)
-                drawn_all.append(drawn)
-                peaks.append(peak)
-        finally:
-            config.dropout = saved_dropout
+        for k, renderer in enumerate(self.renderers):
+            drawn, peak = self._visible(k, points, normals, caps_world, dropout)
+            cam = renderer.camera_from_world.apply(points[drawn])
+            radius = np.full(len(cam), config.marker_radius)
+            stray = self.rng.normal(0.0, config.halo_bias, len(cam)) if config.halo_bias > 0 else 0.0
+            emit_cam, emit_r, emit_peak = [cam], [radius], [peak[drawn]]
+            emit_range = [np.linalg.norm(cam, axis=1) - radius + stray]
+            if ghosts and config.ghost_rate > 0:
+                for pos, kind, amp in self._ghosts(k, points[drawn], caps_world):
+                    gcam = renderer.camera_from_world.apply(pos[None])
+                    guv = renderer.sensor.intrinsics.project(gcam)[0]
+                    if not (gcam[0, 2] > 0.2 and 0 <= guv[0] < renderer.shape[1] and 0 <= guv[1] < renderer.shape[0]):
+                        continue
+                    rad = config.marker_radius * self.rng.uniform(0.4, 1.0)
+                    emit_cam.append(gcam)
+                    emit_r.append(np.array([rad]))
+                    emit_peak.append(np.array([amp]))
+                    emit_range.append(np.linalg.norm(gcam, axis=1) - (rad if kind == 0 else 0.0))
+                    ghost_pos.append(pos)
+                    ghost_sensor.append(k)
+                    ghost_kind.append(kind)
+            emitters = Emitter(np.concatenate(emit_cam), np.concatenate(emit_r), np.concatenate(emit_peak),
+                               np.concatenate(emit_range))
+            caps_cam = None
+            if caps_world is not None:
+                inv = renderer.camera_from_world
+                caps_cam = (inv.apply(caps_world[0]), inv.apply(caps_world[1]), caps_world[2])
+            ir, depth = renderer.render(emitters, caps_cam)
+            irs.append(ir)
+            depths.append(depth)
+            drawn_all.append(drawn)
+            peaks.append(peak)
         truth = FrameTruth(points, np.stack(drawn_all), np.stack(peaks),
                            np.array(ghost_pos).reshape(-1, 3), np.array(ghost_sensor, dtype=np.int64),
                            np.array(ghost_kind, dtype=np.int64))

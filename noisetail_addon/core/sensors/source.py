@@ -81,6 +81,7 @@ class ToFCaptureSource(Source):
         total = self.capture.num_frames(self.sequence)
         if self._index >= total:
             if not self.loop:
+                self.status = "end of capture"
                 time.sleep(max(0.0, timeout))
                 return []
             self._index = 0

@@ -90,8 +90,9 @@ class LivePose:
 
 # Acquisition budget for live use: the tracking solve's seed (a cold fit from the network's
 # landmarks, then associate -> refit rounds, from two facing hypotheses) with fewer iterations.
-# Measured on the example take (20 acquisitions, each followed by 20 tracked frames): 87 ms per
-# acquisition instead of 151 ms, every seed held and every following frame tracked with both.
+# Measured on the example take (20 acquisitions, each followed by 20 tracked frames): 149 ms per
+# acquisition instead of 236 ms on a busy machine (87 vs 151 ms with the two-start seed of an
+# earlier tracker), every seed held and every following frame tracked with both.
 # A re-acquisition stalls the solver, and a stall is what loses the next frames; so it pays.
 LIVE_SEED = {"seed_stage1": 12, "seed_stage2": 6, "seed_rounds": 2, "refit_stage1": 2, "refit_stage2": 3}
 

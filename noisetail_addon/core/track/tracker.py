@@ -75,6 +75,7 @@ class TrackOptions:
     # A track that lost hold asks the network again at most once per this many seconds (the
     # network and a cold fit cost tens of frames' tracking; between tries, tracking goes on).
     reacquire_interval_s: float = 0.25
+    reacquire_cold: bool = False  # re-acquire with a cold network fit (else from the track's last pose)
     incomplete_markers: int = 3  # this many markers and points both left over also ask the network
     # A frame's score is its number of assigned markers the fitted body explains within this
     # radius: a mislabeled point is far from the body fitted to the others (its sigma grows, the
@@ -261,7 +262,7 @@ class Tracker:
         expected = np.minimum(typical, frames.visible[idx])
         return (frames.count(idx) >= o.hold_fraction * expected) & (frames.residual[idx] <= o.hold_residual)
 
-    def seed_frames(self, points, network_targets, network_sigma, betas, frames: _Frames, idx):
+    def seed_frames(self, points, network_targets, network_sigma, betas, frames: _Frames, idx, init=None):
         """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds,
         from three starting bodies per frame, keeping the one that explains most recorded points:
         - the body fitted to the network's landmarks;
@@ -270,7 +271,9 @@ class Tracker:
           body labels every marker as its mirror partner and still explains the cloud);
         - the rest pose (a T-pose) rigidly aligned to the network's landmarks: every take opens
           in a calibration pose, where a weak network is worst (arms bent at the face where the
-          actor holds them out) but its torso is right."""
+          actor holds them out) but its torso is right.
+        ``init``: (rot, trans) to start the network fit from (a re-acquired frame starts from its
+        track's last pose: a few iterations instead of a cold fit)."""
         chunk = self.options.chunk
         count = len(idx)
         num_hypotheses = 3
@@ -280,7 +283,9 @@ class Tracker:
         gates = np.full((num_hypotheses * count, self.num_markers), self.options.gate_body)
         for start in range(0, count, chunk):
             sl = slice(start, start + chunk)
-            fit = self.fitter.fit(network_targets[sl], betas=betas, options=self.seed_fit,
+            fit = self.fitter.fit(network_targets[sl], betas=betas,
+                                  options=self.seed_fit if init is None else self.refit,
+                                  init=None if init is None else (init[0][sl], init[1][sl]),
                                   sigma_seed=None if network_sigma is None else network_sigma[sl])
             turned = fit.rot_local.copy()
             turned[:, 0] = _half_turn_about(fit.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ fit.rot_local[:, 0]
@@ -501,7 +506,8 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     if len(lost) and run_network is not None:  # re-acquire: the network, then seed-style association
         targets, sigma = run_network(lost)
         retry = _Frames(len(lost), num_markers, tracker.num_landmarks, state.rot.shape[1], TRACK_REACQUIRED)
-        tracker.seed_frames(points_now[lost], targets, sigma, betas, retry, np.arange(len(lost)))
+        tracker.seed_frames(points_now[lost], targets, sigma, betas, retry, np.arange(len(lost)),
+                            init=None if tracker.options.reacquire_cold else (state.rot[lost], state.trans[lost]))
         better = tracker.score(retry) > tracker.score(out, lost)
         if better.any():
             out.copy_rows(_subset_into(retry, batch, lost), lost[better])
