@@ -154,8 +154,8 @@ def test_causal_tracker_follows_the_take_frame_by_frame(example, model):
 def test_tracking_refuses_bad_input_with_a_named_error(example, model):
     take, body, layout, _ = example
     empty = MarkerTake(points=np.full((5, 10, 3), np.nan), fps=120.0, source_path="nan_take.c3d")
-    result = solve_take(empty, model, body, layout, options=SolveOptions(calibrate=False))
-    assert result.solved.sum() == 0 and set(result.status) == {"too_few_landmarks"}
+    with pytest.raises(SolveError, match=r"nan_take.c3d: no frame could be solved \(too_few_landmarks: 5 of 5"):
+        solve_take(empty, model, body, layout, options=SolveOptions(calibrate=False))
     with pytest.raises(SolveError, match="no frames"):
         solve_take(take, model, body, layout, frames="10:10")
 

@@ -355,6 +355,11 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
     timings["final_fit_s"] = time.perf_counter() - t_fit
 
     solved = fit.solved
+    if not solved.any() and not fit.interrupted and not (cancel is not None and cancel.is_set()):
+        reasons, counts = np.unique(fit.status, return_counts=True)
+        raise SolveError(f"{take.source_path or 'take'}: no frame could be solved ("
+                         + ", ".join(f"{r}: {c}" for r, c in zip(reasons, counts)) + " of "
+                         f"{take.num_frames} frames); nothing was written")
     poses = np.zeros((take.num_frames, body.num_joints, 3))
     poses[solved] = matrix_to_axis_angle(fit.rot_local[solved])
     trans = fit.trans.copy()
