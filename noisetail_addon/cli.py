@@ -160,6 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_solve_parser(commands).set_defaults(run=_solve)
     add_evaluate_real_parser(commands)
     add_bench_parser(commands)
+    from .core.stream.cli import add_stream_parser
+
+    add_stream_parser(commands)
+    from .core.sensors.cli import add_sensors_parser
+
+    add_sensors_parser(commands)
     return parser
 
 
