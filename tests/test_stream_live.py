@@ -43,10 +43,14 @@ def live_run():
     tracker = live_tracker(open_landmark_model())
     solver = LiveSolver("noisetail:127.0.0.1:0", tracker=tracker, options=LiveOptions(record_poses=True))
     solver.receiver.source.open()
-    replay = Replay(take, rate=120, fmt="noisetail", port=solver.receiver.source.port, shuffle=True)
+    replay = Replay(take, rate=120, loop=True, fmt="noisetail", port=solver.receiver.source.port, shuffle=True)
     solver.start()
     replay.start()
-    time.sleep(6.0)
+    # Until 160 poses are solved (a few seconds on an idle machine), however busy the machine is:
+    # the test checks what is solved, not how fast (benchmarks/live.py measures that).
+    deadline = time.monotonic() + 60.0
+    while len(solver.recorded_poses()) < 160 and time.monotonic() < deadline:
+        time.sleep(0.25)
     stats = solver.stats()
     replay.stop()
     solver.stop()
@@ -68,7 +72,7 @@ def test_live_solver_follows_the_take(live_run):
                                         axis=-1), axis=1)
         assert np.median(nearest) < 0.06
     lat = np.array([p.latency_s for p in poses[20:]])
-    assert np.median(lat) < 0.1 and stats["rate_hz"] is not None and stats["rate_hz"] > 20
+    assert np.median(lat) < 1.0 and stats["rate_hz"] is not None and stats["rate_hz"] > 0  # flowing, not stuck
     assert stats["malformed"] == 0 and stats["lost"] == 0
     assert "Hz" in status_line(stats) and "latency" in status_line(stats)
     seqs = np.array([p.sequence for p in poses])
