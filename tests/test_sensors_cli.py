@@ -77,6 +77,107 @@ def test_calibrate_extract_fuse_evaluate(capture, calib, tmp_path, capsys):
     assert scores["fused"]["recall_seen"] > 0.7 and scores["fused"]["error_mm"]["median"] < 15.0
 
 
+REPORT_SENSOR_KEYS = {"rotation_error_deg", "translation_error_mm", "residual_3d_rms_mm", "residual_3d_median_mm",
+                      "reprojection_rms_px", "depth_rms_mm", "depth_offset_mm", "observations"}
+
+
+def test_calibrate_json_report(capture, tmp_path, capsys):
+    """``calibrate --json``: per sensor the error against the simulator's truth (deg, mm) beside
+    its residuals, and the 3D marker residual; ``--report`` is the same option."""
+    out, report_path = tmp_path / "calibration.json", tmp_path / "report.json"
+    assert main(["sensors", "calibrate", str(capture), "-o", str(out), "--json", str(report_path)]) == 0
+    assert "vs the simulator's truth (world)" in capsys.readouterr().out
+    report = json.loads(report_path.read_text())
+    assert report["truth_known"] is True and report["capture"] == str(capture)
+    assert set(report["sensors"]) == {"sensor0", "sensor1"}
+    for name, entry in report["sensors"].items():
+        assert REPORT_SENSOR_KEYS <= set(entry), (name, sorted(entry))
+        assert 0 <= entry["rotation_error_deg"] < 1.0 and 0 <= entry["translation_error_mm"] < 30.0
+        assert entry["residual_3d_rms_mm"] < 20.0
+    assert 0 < report["residual_3d_rms_mm"] < 20.0 and report["residual_3d_median_mm"] <= report["residual_3d_rms_mm"]
+    errors = report["errors_vs_truth"]
+    assert errors["frame"] == "world" and errors["gravity_tilt_deg"] < 1.0
+    assert errors["sensors"]["sensor1"]["rotation_deg"] == report["sensors"]["sensor1"]["rotation_error_deg"]
+    assert errors["wand_marker"]["found"] > 0.8 and errors["wand_marker"]["error_mm"]["median"] < 15.0
+    # The old report's keys are all still there (the file is a superset of --report's).
+    for key in ("wand_frames", "wand_frames_used", "pairs", "bundle_adjustment", "sensor_heights_m", "seconds"):
+        assert key in report
+    # The calibration itself never saw the truth: the file is the one --report wrote before.
+    assert SensorCalibration.load(out).report["wand_frames"] == report["wand_frames"]
+    alias = tmp_path / "alias.json"
+    assert main(["sensors", "calibrate", str(capture), "-o", str(tmp_path / "c2.json"), "--report", str(alias)]) == 0
+    assert json.loads(alias.read_text())["sensors"].keys() == report["sensors"].keys()
+
+
+def test_calibrate_report_without_truth_or_floor(capture, tmp_path):
+    import shutil
+
+    blind = tmp_path / "blind"
+    shutil.copytree(capture, blind, ignore=shutil.ignore_patterns("truth.npz", "take"))
+    report_path = tmp_path / "r.json"
+    assert main(["sensors", "calibrate", str(blind), "-o", str(tmp_path / "c.json"), "--json", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["truth_known"] is False and report["errors_vs_truth"] is None
+    assert all(v["rotation_error_deg"] is None and v["translation_error_mm"] is None for v in report["sensors"].values())
+    assert report["residual_3d_rms_mm"] > 0
+    # No Γ: the world is the reference camera, and the truth is compared there.
+    report_path = tmp_path / "nofloor.json"
+    assert main(["sensors", "calibrate", str(capture), "-o", str(tmp_path / "c3.json"), "--no-floor",
+                 "--json", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    errors = report["errors_vs_truth"]
+    assert errors["frame"] == "reference sensor" and errors["gravity_tilt_deg"] is None
+    assert errors["sensors"]["sensor0"]["rotation_deg"] < 1e-6 and errors["sensors"]["sensor0"]["translation_mm"] < 1e-6
+    assert errors["sensors"]["sensor1"]["rotation_deg"] < 0.2 and errors["sensors"]["sensor1"]["translation_mm"] < 10.0
+    assert errors["wand_marker"]["error_mm"]["median"] < 15.0
+
+
+def test_run_writes_the_fused_take(capture, calib, tmp_path):
+    """``run -o take.c3d``: the file holds exactly the clouds the chain fuses, frame by frame;
+    ``fuse`` (its older name) writes the same."""
+    from noisetail_addon.core.sensors import extract_sequence, fuse_frame
+
+    take_path = tmp_path / "take.c3d"
+    assert main(["sensors", "run", str(capture), "--calib", str(calib), "-o", str(take_path)]) == 0
+    take = read_take(take_path)
+    cap = open_capture(capture)
+    calibration = SensorCalibration.load(calib)
+    fused = [fuse_frame(obs, calibration) for obs in extract_sequence(cap, "take")]
+    assert take.num_frames == len(fused) == 9 and take.fps == 30.0 and take.labels is None
+    assert take.num_points == max(len(f) for f in fused)
+    for i, frame in enumerate(fused):
+        got = take.points[i][np.isfinite(take.points[i]).all(axis=1)]
+        assert len(got) == len(frame)
+        assert np.abs(got - frame.points).max() < 1e-4  # the C3D's float precision (mm in float32)
+    side = np.load(tmp_path / "take.fusion.npz")
+    assert np.allclose(side["confidence"][0, :len(fused[0])], fused[0].confidence)
+    old = tmp_path / "old.c3d"
+    assert main(["sensors", "fuse", str(capture), "--calib", str(calib), "-o", str(old)]) == 0
+    assert np.array_equal(read_take(old).points, take.points, equal_nan=True)
+
+
+def test_run_streams_and_checks_its_target(capture, calib, tmp_path, capsys):
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    receiver.settimeout(5.0)
+    port = receiver.getsockname()[1]
+    try:
+        assert main(["sensors", "run", str(capture), "--calib", str(calib), "--stream", f"127.0.0.1:{port}",
+                     "--rate", "200", "--frames", "3"]) == 0
+        frames = [noisetail_format.decode_frame(receiver.recv(65536)) for _ in range(3)]
+    finally:
+        receiver.close()
+    assert [f.sequence for f in frames] == [0, 1, 2] and all(len(f.points) > 5 for f in frames)
+    capsys.readouterr()
+    assert main(["sensors", "run", str(capture), "--calib", str(calib), "--stream", "nowhere"]) == 1
+    assert "stream: expected HOST:PORT" in capsys.readouterr().err
+    assert main(["sensors", "run", str(capture), "--calib", str(calib), "-o", str(tmp_path / "t.c3d"),
+                 "--frames", "2"]) == 1
+    assert "--frames goes with --stream" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one of -o / --stream is required
+        main(["sensors", "run", str(capture), "--calib", str(calib)])
+
+
 def test_stream_sends_ntlc_datagrams(capture, calib):
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     receiver.bind(("127.0.0.1", 0))

@@ -9,7 +9,12 @@ sensors -> marker estimates per sensor -> one fused, unstructured cloud, the mod
                   ``SensorRig`` for live use, ``fused_take`` for a ``MarkerTake``.
 * ``capture``   - the capture folder format (frames as .npz) and extracted-marker files.
 * ``simulate``  - a simulated rig with the failure modes of real ToF marker capture.
-* ``evaluate``  - scores against a simulation's ground truth.
+* ``evaluate``  - scores against a simulation's ground truth (calibration, clouds, noise
+                  statistics in the terms of the training corruption).
+* ``source``    - ``SensorFrames``, the interface a device driver fills (``CaptureFrames`` plays a
+                  capture folder), ``record_frames``, and the chain as a live stream source
+                  (``ToFSource``) or NTLC sender (``send_frames``); it imports ``core.stream``, so
+                  it is not imported here.
 
 bpy-free: numpy and scipy only. See ``docs/sensors.md``.
 """

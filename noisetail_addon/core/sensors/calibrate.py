@@ -437,6 +437,7 @@ def bundle_adjust(wand: list, intrinsics: list, ref_from: list[RigidTransform], 
     details["reprojection_rms_px"] = float(np.sqrt(np.mean(reproj ** 2)))
     details["depth_rms_mm"] = float(1000 * np.sqrt(np.mean(depth_err ** 2)))
     details["residual_3d_rms_mm"] = float(1000 * np.sqrt(np.mean(err3d ** 2)))
+    details["residual_3d_median_mm"] = float(1000 * np.median(err3d))
     details["wand_points"] = points
     details["depth_offsets"] = off
     details["wand_frames"] = used

@@ -1,5 +1,10 @@
 """``python -m noisetail_addon sensors ...``: simulate a ToF rig, calibrate it, extract and fuse
-markers, score against a simulation's truth. Registered from ``noisetail_addon/cli.py``."""
+markers, score against a simulation's truth. Registered from ``noisetail_addon/cli.py``.
+
+The two working commands: ``sensors calibrate DIR -o calibration.json [--json report.json]``
+(blind: the truth of a simulated capture is read only for the report) and ``sensors run DIR
+--calib calibration.json -o take.c3d | --stream HOST:PORT``. ``fuse`` and ``stream`` are the
+older names of ``run -o`` and ``run --stream`` and stay."""
 
 from __future__ import annotations
 
@@ -70,6 +75,7 @@ def _simulate(args) -> int:
 def _calibrate(args) -> int:
     from .calibrate import CalibrationOptions, calibrate_sensors
     from .capture import extract_sequence, open_capture
+    from .evaluate import calibration_report, load_truth
 
     capture = open_capture(args.capture)
     if not capture.has("wand"):
@@ -93,8 +99,18 @@ def _calibrate(args) -> int:
         g = calibration.gravity
         print(f"  Γ: long {1000 * g['long_length_m']:.1f} mm, short {1000 * g['short_length_m']:.1f} mm, "
               f"angle {g['angle_deg']:.2f} deg" + "".join(f"; warning: {w}" for w in g["warnings"]))
-    if args.report:
-        Path(args.report).write_text(json.dumps(_jsonable(calibration.report), indent=1) + "\n")
+    truth = load_truth(capture.path) if (capture.path / "truth.npz").exists() else None
+    report = calibration_report(calibration, truth, wand)
+    report["capture"] = str(capture.path)
+    report["calibration_file"] = str(args.output)
+    if report["truth_known"]:
+        err = report["errors_vs_truth"]
+        print("  vs the simulator's truth (" + err["frame"] + "): " + "; ".join(
+            f"{name} {v['rotation_deg']:.3f} deg, {v['translation_mm']:.1f} mm" for name, v in err["sensors"].items())
+            + (f"; wand marker {err['wand_marker']['error_mm'].get('median', float('nan')):.1f} mm median"
+               if "wand_marker" in err else ""))
+    if args.json:
+        Path(args.json).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
     return 0
 
 
@@ -183,7 +199,7 @@ def _fuse(args) -> int:
 def _evaluate(args) -> int:
     from .calibrate import SensorCalibration
     from .capture import open_capture
-    from .evaluate import calibration_errors, extraction_errors, load_truth, marker_errors
+    from .evaluate import calibration_errors, extraction_errors, load_truth, marker_errors, truth_poses
 
     capture = open_capture(args.capture)
     truth = load_truth(capture.path)
@@ -192,11 +208,15 @@ def _evaluate(args) -> int:
     frames, fused, timings, fuse_times = _fuse_capture(args, capture, calibration)
     seq = args.sequence
     seen = (truth[f"{seq}_peak"] >= args.threshold).any(axis=1)
+    # Without a Γ the calibrated world is the reference camera's: the truth is moved there.
+    _, calib_from_truth, _ = truth_poses(calibration, truth["world_from_sensor"])
+    points = calib_from_truth.apply(truth[f"{seq}_points"].reshape(-1, 3)).reshape(truth[f"{seq}_points"].shape)
+    ghost_points = calib_from_truth.apply(truth[f"{seq}_ghost_points"].reshape(-1, 3))
     report = {
         "calibration": calibration_errors(calibration, truth["world_from_sensor"]),
         "extraction": extraction_errors(frames, truth, seq, args.threshold),
-        "fused": marker_errors([f.points for f in fused], truth[f"{seq}_points"], seen, truth[f"{seq}_ghost_frame"],
-                               truth[f"{seq}_ghost_points"], [f.sensors for f in fused]),
+        "fused": marker_errors([f.points for f in fused], points, seen, truth[f"{seq}_ghost_frame"],
+                               ghost_points, [f.sensors for f in fused]),
         "times_ms": {"extract_per_sensor_frame_median": 1000 * float(np.median(timings)) if timings else None,
                      "fuse_per_frame_median": 1000 * float(np.median(fuse_times))},
     }
@@ -204,7 +224,9 @@ def _evaluate(args) -> int:
     print(f"calibration: rotation {cal['rotation_deg_mean']:.3f} deg mean ({cal['rotation_deg_max']:.3f} max), "
           f"translation {cal['translation_mm_mean']:.1f} mm mean ({cal['translation_mm_max']:.1f} max); between sensors "
           f"{max(v['rotation_deg'] for v in cal['pairs'].values()):.3f} deg, "
-          f"{max(v['translation_mm'] for v in cal['pairs'].values()):.1f} mm max; gravity tilt {cal['gravity_tilt_deg']:.3f} deg")
+          f"{max(v['translation_mm'] for v in cal['pairs'].values()):.1f} mm max; "
+          + (f"gravity tilt {cal['gravity_tilt_deg']:.3f} deg" if cal["gravity_tilt_deg"] is not None
+             else "no gravity (relative to the reference sensor)"))
     print(f"fused: recall {100 * fus['recall_all']:.1f} % of all markers, {100 * fus['recall_seen']:.1f} % of seen; "
           f"precision {100 * fus['precision']:.1f} % (ghosts {100 * fus['ghost_share']:.1f} %, duplicates "
           f"{100 * fus['duplicate_share']:.1f} %); error median {fus['error_mm'].get('median', float('nan')):.1f} mm, "
@@ -214,18 +236,23 @@ def _evaluate(args) -> int:
     return 0
 
 
-def _stream(args) -> int:
+def _host_port(text: str, field: str) -> tuple[str, int]:
+    host, _, port = (text or "").rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise SensorDataError(field, f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def _stream(args, field: str = "to") -> int:
     from .calibrate import SensorCalibration
     from .capture import open_capture
     from .fuse import FusionOptions
     from .source import send_capture
 
+    host, port = _host_port(args.to, field)
     capture = open_capture(args.capture)
     calibration = SensorCalibration.load(args.calib)
     _check_calibration(calibration, capture)
-    host, _, port = args.to.rpartition(":")
-    if not host or not port.isdigit():
-        raise SensorDataError("to", f"expected HOST:PORT, got {args.to!r}")
     options = FusionOptions(radius=args.radius, min_sensors=args.min_sensors, floor_clip=args.floor_clip)
     print(f"streaming {capture.path} ({args.sequence}) as NoiseTail UDP to {host}:{port} ...", file=sys.stderr)
     stats = send_capture(capture, calibration, host, int(port), args.sequence, args.rate, args.loop, args.frames,
@@ -234,6 +261,24 @@ def _stream(args) -> int:
           f"{stats['points_per_frame']:.1f} points per frame, extraction + fusion "
           f"{stats['chain_ms_median'] or 0:.2f} ms median per frame")
     return 0
+
+
+def _run(args) -> int:
+    """``sensors run``: a capture -> fused clouds, to a take file (``fuse``) or to a live
+    receiver (``stream``)."""
+    if args.output:
+        for flag, value in (("--rate", args.rate), ("--frames", args.frames), ("--loop", args.loop or None)):
+            if value is not None:
+                raise SensorDataError(flag.lstrip("-"), f"{flag} goes with --stream, not with -o")
+        return _fuse(args)
+    args.to = args.stream
+    return _stream(args, "stream")
+
+
+def _add_stream_arguments(parser) -> None:
+    parser.add_argument("--rate", type=float, default=None, help="frames per second (default: the capture's)")
+    parser.add_argument("--loop", action="store_true", help="start over at the end")
+    parser.add_argument("--frames", type=int, default=None, help="stop after this many frames")
 
 
 def _add_extract_arguments(parser) -> None:
@@ -281,7 +326,9 @@ def add_sensors_parser(commands) -> None:
     cal = sub.add_parser("calibrate", help="extrinsics from the wand (bundle adjustment) and gravity from the Γ")
     cal.add_argument("capture", help="capture folder")
     cal.add_argument("-o", "--output", required=True, help="calibration JSON to write")
-    cal.add_argument("--report", default=None, help="also write the residual report as JSON")
+    cal.add_argument("--json", "--report", dest="json", default=None, metavar="REPORT.json",
+                     help="also write the report as JSON: per sensor its residuals (reprojection, depth, 3D) and, "
+                          "for a simulated capture, its rotation (deg) and translation (mm) error against the truth")
     cal.add_argument("--no-floor", action="store_true", help="ignore the floor Γ (world = the reference camera)")
     cal.add_argument("--seed", type=int, default=0, help="RANSAC seed")
     _add_extract_arguments(cal)
@@ -294,19 +341,28 @@ def add_sensors_parser(commands) -> None:
     _add_extract_arguments(ext)
     ext.set_defaults(run=_extract)
 
-    fuse = sub.add_parser("fuse", help="fuse all sensors' markers into one cloud per frame and write a take")
+    run = sub.add_parser("run", help="a capture -> fused clouds: a take file (-o take.c3d) or the live stream "
+                                     "(--stream HOST:PORT, NTLC over UDP to 'stream ... --source noisetail')")
+    run.add_argument("capture", help="capture folder")
+    target = run.add_mutually_exclusive_group(required=True)
+    target.add_argument("-o", "--output", default=None, help="take to write (.c3d, .trc, .csv, .npz) and "
+                                                             "TAKE.fusion.npz beside it (per-point confidence)")
+    target.add_argument("--stream", default=None, metavar="HOST:PORT", help="send the clouds to a receiver")
+    _add_stream_arguments(run)
+    _add_fuse_arguments(run)
+    run.set_defaults(run=_run)
+
+    fuse = sub.add_parser("fuse", help="= run -o: fuse all sensors' markers into one cloud per frame and write a take")
     fuse.add_argument("capture", help="capture folder")
     fuse.add_argument("-o", "--output", required=True, help="take to write (.c3d, .trc, .csv, .npz)")
     _add_fuse_arguments(fuse)
     fuse.set_defaults(run=_fuse)
 
-    stream = sub.add_parser("stream", help="run the live chain on a capture and send the clouds to a NoiseTail "
-                                           "receiver (NTLC over UDP; 'stream' commands with source noisetail)")
+    stream = sub.add_parser("stream", help="= run --stream: run the live chain on a capture and send the clouds to "
+                                           "a NoiseTail receiver (NTLC over UDP; 'stream' commands with source noisetail)")
     stream.add_argument("capture", help="capture folder")
     stream.add_argument("--to", default="127.0.0.1:9763", help="receiver HOST:PORT (default 127.0.0.1:9763)")
-    stream.add_argument("--rate", type=float, default=None, help="frames per second (default: the capture's)")
-    stream.add_argument("--loop", action="store_true", help="start over at the end")
-    stream.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    _add_stream_arguments(stream)
     _add_fuse_arguments(stream)
     stream.set_defaults(run=_stream)
 
