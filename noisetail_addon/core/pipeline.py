@@ -507,7 +507,8 @@ def _calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layou
     calibrated, relabeled = relabel_swapped_placements(body, layout, result.layout, result.betas)
     summary = {"relabeled": relabeled, "frames": int(len(result.frames)), "seconds": result.seconds,
                "rmse_before_mm": float(np.sqrt(np.nanmean(result.rmse_before ** 2)) * 1e3),
-               "rmse_after_mm": result.summary()["rmse_mm"], "betas": [float(b) for b in result.betas]}
+               "rmse_after_mm": float(np.sqrt(np.nanmean(result.rmse_after ** 2)) * 1e3),
+               "betas": [float(b) for b in result.betas]}
     return calibrated, result.betas, summary
 
 
