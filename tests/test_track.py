@@ -229,3 +229,19 @@ def test_cli_writes_the_labeled_take_and_the_subject_layout(tmp_path):
     err = np.linalg.norm(back.points - original, axis=-1)[seen]
     assert np.median(err) < 1e-3  # observed points written back under their solved labels
     assert (tmp_path / "s_layout.json").exists()
+
+
+def test_row_nanmedian_matches_numpy():
+    import warnings
+
+    from noisetail_addon.core.fit.rowstats import row_nanmedian
+
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        x = rng.normal(size=(4, int(rng.integers(1, 70))))
+        x[rng.random(x.shape) < 0.3] = np.nan
+        x[0] = np.nan  # a row with nothing finite
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            expected = np.nanmedian(x, axis=1)
+        np.testing.assert_allclose(row_nanmedian(x), expected, equal_nan=True)

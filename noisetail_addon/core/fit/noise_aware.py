@@ -37,6 +37,7 @@ import numpy as np
 from scipy import optimize, sparse
 
 from .linsolve import solve_spd
+from .rowstats import row_nanmedian
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from ..layouts.landmarks import LayoutLandmarks
 from .frame_lm import rigid_align
@@ -405,7 +406,7 @@ class _Problem:
         if o.sigma_floor_relative > 0:
             norms = np.where(active, np.sqrt(squared), np.nan)
             if self.group_matrix is None:
-                scale = np.nanmedian(norms, axis=1)
+                scale = row_nanmedian(norms)
             else:
                 scale = np.zeros(len(rows))
                 group_ids = self.groups[rows]
@@ -640,7 +641,7 @@ class _Problem:
             if o.sigma_floor_relative > 0:
                 start = self.evaluate(rows, state)
                 norms = np.where(active, np.linalg.norm(start.residual, axis=-1), np.nan)
-                floor = np.maximum(floor, o.sigma_floor_relative * np.nan_to_num(np.nanmedian(norms, axis=1)))
+                floor = np.maximum(floor, o.sigma_floor_relative * np.nan_to_num(row_nanmedian(norms)))
             floor = np.minimum(floor, o.sigma_max * 0.999)
             lower[:, slot["log_sigma"]] = np.log(floor)[:, None]
             upper[:, slot["log_sigma"]] = np.log(o.sigma_max)

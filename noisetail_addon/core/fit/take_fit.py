@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .noise_aware import BodyFitter, FitOptions
+from .rowstats import row_nanmedian
 
 STATUS_OK = "ok"
 STATUS_POOR = "poor_fit"  # solved, but the median residual is above ``poor_residual``
@@ -203,7 +204,7 @@ def fit_take(fitter: BodyFitter, targets: np.ndarray, confidences: np.ndarray | 
                                  options=warm_options, groups=None if window == 1 else _groups_for(idx),
                                  previous_landmarks=previous, sigma_seed=sub_seed(idx))
                 store(idx, fit)
-                lost = np.nanmedian(np.where(np.isfinite(fit.sigma), fit.residuals, np.nan), axis=1) > options.relock_residual
+                lost = row_nanmedian(np.where(np.isfinite(fit.sigma), fit.residuals, np.nan)) > options.relock_residual
                 if lost.any():
                     lost_idx = idx[lost]
                     keep = (rot[lost_idx].copy(), trans[lost_idx].copy(), sigma[lost_idx].copy(),
@@ -231,7 +232,7 @@ def fit_take(fitter: BodyFitter, targets: np.ndarray, confidences: np.ndarray | 
     timings["frames_solved"] = int(solved.sum())
     median = np.full(num_frames, np.nan)
     if solved.any():
-        median[solved] = np.nanmedian(np.where(np.isfinite(sigma[solved]), residuals[solved], np.nan), axis=1)
+        median[solved] = row_nanmedian(np.where(np.isfinite(sigma[solved]), residuals[solved], np.nan))
     status[solved] = np.where(median[solved] > options.poor_residual, STATUS_POOR, STATUS_OK)
     return TakeFit(rot, trans, betas, sigma, residuals, energy, status.astype(str), solved, cold, shape_idx, timings,
                    interrupted)

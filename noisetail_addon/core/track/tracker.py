@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..fit.rowstats import row_nanmedian
 from .associate import associate
 
 TRACK_SEED = "seed"
@@ -166,7 +167,7 @@ def _median_assigned_residual(residuals: np.ndarray, assigned: np.ndarray) -> np
     values = np.where(assigned, residuals, np.nan)
     out = np.full(len(values), np.inf)
     has = assigned.any(1)
-    out[has] = np.nanmedian(values[has], axis=1)
+    out[has] = row_nanmedian(values[has])
     return out
 
 
