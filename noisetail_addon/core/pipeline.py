@@ -88,7 +88,11 @@ class SolveOptions:
     calibration_passes: int = 2
     calibration_window_s: float = 30.0  # the opening seconds the calibration learns from (0: the whole take)
     # Fit the network's joint landmarks too, beside the recorded markers (the network then runs on
-    # every frame). Off: measured on CMU 01_01 it does not help once markers are labeled (README).
+    # every frame, ~6 ms a frame batched). Measured on CMU 01_01, 600 frames, tracked without
+    # calibration (20-frame blocks' RMSE): clean 16.5 -> 17.5 mm mean (worse); at the paper's
+    # corruption 24.8 -> 22.9 mm mean and the worst block 336 -> 81 mm (the joints hold a limb
+    # whose markers are all hidden longer than the gap bridge). Off by default for its cost and
+    # the clean case; on for heavily occluded takes.
     network_joints: bool = False
     # Gaps of a labeled marker up to this long are bridged from its own motion before the final fit
     # (core.track.gapfill); the bridged samples stay flagged as filled. 0: off.
@@ -781,10 +785,14 @@ def add_stage_arguments(p) -> None:
                    help="fit the network's landmarks frame by frame (no labeling of the raw points)")
     p.add_argument("--no-calibrate", action="store_true",
                    help="keep the layout as given (no subject calibration after the first labeling)")
+    p.add_argument("--network-joints", action="store_true",
+                   help="also fit the network's joint landmarks (holds limbs whose markers stay hidden; runs the "
+                        "network on every frame)")
 
 
 def stage_options(args) -> dict:
-    return {"track": not getattr(args, "no_track", False), "calibrate": not getattr(args, "no_calibrate", False)}
+    return {"track": not getattr(args, "no_track", False), "calibrate": not getattr(args, "no_calibrate", False),
+            "network_joints": bool(getattr(args, "network_joints", False))}
 
 
 def open_landmark_model(path=None):
