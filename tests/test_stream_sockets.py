@@ -18,7 +18,7 @@ from noisetail_addon.core.stream import (FrameQueue, LiveOptions, LiveSolver, Re
 from noisetail_addon.core.stream.sources import NoiseTailUdpSource
 
 
-def wait_for(check, timeout=5.0, step=0.01):
+def wait_for(check, timeout=20.0, step=0.01):  # generous: CI machines are busy; success returns at once
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if check():
@@ -332,11 +332,12 @@ def test_waiting_for_a_server_that_is_not_there():
     solver = LiveSolver(f"qtm:127.0.0.1:{port}", tracker=FakeTracker())
     solver.receiver.retry_s = 0.05
     solver.start()
-    assert wait_for(lambda: solver.receiver.stats.error != "")
+    # The receiver's error can come before the solver thread is ready ("starting"): wait for both.
+    assert wait_for(lambda: solver.receiver.stats.error != "" and solver.stats()["state"] == "waiting")
     stats = solver.stats()
     assert stats["state"] == "waiting" and "refused" in stats["error"].lower()
     take = _take(30)
     replay = Replay(take, rate=120, fmt="qtm", port=port, loop=True).start()  # the server comes up
-    assert wait_for(lambda: solver.stats()["solved"] > 5, 5)
+    assert wait_for(lambda: solver.stats()["solved"] > 5)
     replay.stop()
     solver.stop()
