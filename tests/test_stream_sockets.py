@@ -313,7 +313,7 @@ def test_silent_sender_shows_and_recovers():
     burst(0, 30)
     assert wait_for(lambda: solver.stats()["solved"] > 0)
     assert solver.stats()["state"] in ("seed", "forward")
-    assert wait_for(lambda: solver.stats()["state"] == "silent", 3)
+    assert wait_for(lambda: solver.stats()["state"] == "silent")
     line = status_line(solver.stats())
     assert "silent" in line and solver.running and solver.receiver.running
     time.sleep(0.8)  # a gap longer than reacquire_after_gap_s: the tracker is reset on resume
