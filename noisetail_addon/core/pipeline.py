@@ -569,11 +569,11 @@ def relabel_swapped_placements(body: BodyModel, reference: Layout, calibrated: L
 def _attach_labeling(result: "SolveResult", points: np.ndarray, point_of_marker: np.ndarray, confidence: np.ndarray,
                      track_state: np.ndarray, layout: Layout) -> None:
     """The labeled trajectories (observed where assigned, else the solved body: gap-filled)."""
-    from .track import point_labels
+    from .track import observed_markers, point_labels
 
     num_markers = layout.num_markers
     assigned = point_of_marker >= 0
-    observed = np.take_along_axis(points, np.clip(point_of_marker, 0, None)[..., None], axis=1)
+    observed = observed_markers(points, point_of_marker)
     body = result.fitted_landmarks[:, :num_markers]
     solved = result.solved[:, None]
     result.marker_points = np.where(assigned[..., None], observed, np.where(solved[..., None], body, np.nan))

@@ -83,6 +83,15 @@ def associate(predicted: np.ndarray, points: np.ndarray, gate, scale=None) -> As
     return out
 
 
+def observed_markers(points: np.ndarray, point_of_marker: np.ndarray) -> np.ndarray:
+    """(..., N, 3) points and (..., M) point index per marker -> (..., M, 3): each marker's
+    assigned point, NaN where unassigned."""
+    point_of_marker = np.asarray(point_of_marker)
+    picked = np.take_along_axis(np.asarray(points, dtype=np.float64), np.clip(point_of_marker, 0, None)[..., None],
+                                axis=-2)
+    return np.where((point_of_marker >= 0)[..., None], picked, np.nan)
+
+
 def point_labels(point_of_marker: np.ndarray, num_points: int) -> np.ndarray:
     """(..., M) point index per marker -> (..., N) marker index per point, -1 for points no marker took."""
     point_of_marker = np.asarray(point_of_marker)

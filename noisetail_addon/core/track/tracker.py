@@ -1,9 +1,9 @@
 """Tracking: label a take's raw points by following the solved body through time.
 
 Each frame's prediction of where every marker is comes from the frame solved before it, not
-from the landmark network: a marker seen in the previous frame is predicted by its own
-trajectory (position + the body's motion at that marker), an occluded one by the body (its
-marker site, plus the offset it last showed from that site). Observed points are assigned to the
+from the landmark network: the fitted body's marker site plus the offset (observed - site) the
+marker last showed, smoothed over the frames it was seen, moved by the body's motion there (see
+``Tracker.predict``). Observed points are assigned to the
 predictions (``associate``), the body is fitted to the assigned points where they were recorded
 (the noise-aware fit, warm-started from the previous frame), and the step repeats. The network
 seeds each lane and re-acquires where tracking loses hold.
@@ -18,10 +18,10 @@ frame before it -- and each frame keeps the pass that labeled it best.
 
 Causal (``CausalTracker``): the same step, forward only, frame by frame, for live input.
 
-A frame *holds* when it assigned at least ``hold_fraction`` of the take's typical count of
-assigned markers (the median over the seeds: a take whose marker set lacks some of the layout's
-markers is not held to them) and its assigned markers' median fit residual is below
-``hold_residual``.
+A frame *holds* when it assigned at least ``hold_fraction`` of the markers it could: the take's
+typical count (the median over the seeds: a take whose marker set lacks some of the layout's
+markers is not held to them), or the frame's own point count where that is smaller; and its
+assigned markers' median fit residual is below ``hold_residual``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..fit.rowstats import row_nanmedian
-from .associate import associate
+from .associate import associate, observed_markers
 
 TRACK_SEED = "seed"
 TRACK_FORWARD = "forward"
@@ -47,10 +47,10 @@ TRACK_STATES = (TRACK_SEED, TRACK_FORWARD, TRACK_BACKWARD, TRACK_REACQUIRED, TRA
 
 @dataclass
 class TrackOptions:
-    # Gates (metres). A marker assigned in the previous frame is predicted from its own trajectory
-    # (one frame of motion error at >= 60 Hz is a few mm); one predicted by the body carries the
-    # body's error on a subject it was not calibrated for (tens of mm), so it gets a wider gate,
-    # widened further to ``gate_sigmas`` times the marker's fitted sigma.
+    # Gates (metres). A marker assigned in the previous frame has a known offset from its site and
+    # gets ``gate_tracked`` (room for the paper's per-frame shifts of up to 2 cm a coordinate); one
+    # not seen then carries the body's error on a subject it was not calibrated for (tens of mm),
+    # so it gets ``gate_body``, widened to ``gate_sigmas`` times the marker's fitted sigma.
     gate_tracked: float = 0.05
     # A marker seen in the previous frame is predicted from the body fitted to all of them plus
     # its own smoothed offset from its site (observed - body, exponentially averaged with this
@@ -119,9 +119,7 @@ class TrackResult:
 
     def labeled_points(self, points: np.ndarray) -> np.ndarray:
         """(F, M, 3): each marker's assigned observed point, NaN where unassigned."""
-        idx = np.clip(self.point_of_marker, 0, None)
-        out = np.take_along_axis(points, idx[..., None], axis=1)
-        return np.where((self.point_of_marker >= 0)[..., None], out, np.nan)
+        return observed_markers(points, self.point_of_marker)
 
 
 _FIELDS = ("assign", "conf", "dist", "rot", "trans", "sigma", "body", "residual", "marker_residual", "visible", "done",
@@ -153,9 +151,11 @@ class _Frames:
         """Assigned markers the fitted body explains within ``radius``."""
         return ((self.assign[idx] >= 0) & (np.nan_to_num(self.marker_residual[idx], nan=np.inf) < radius)).sum(-1)
 
-    def copy_rows(self, other: "_Frames", rows):
+    def copy_rows(self, other: "_Frames", rows, other_rows=None):
+        """This object's ``rows`` take ``other``'s ``other_rows`` (default: the same rows)."""
+        other_rows = rows if other_rows is None else other_rows
         for name in _FIELDS:
-            getattr(self, name)[rows] = getattr(other, name)[rows]
+            getattr(self, name)[rows] = getattr(other, name)[other_rows]
 
 
 def _stages(options) -> tuple[int, ...]:
@@ -196,11 +196,10 @@ class Tracker:
     def body_markers(self, betas, rot, trans) -> np.ndarray:
         return self.fitter.fl(betas, rot, trans)[:, :self.num_markers]
 
-    def body_gate(self, sigma: np.ndarray | None) -> np.ndarray:
+    def body_gate(self, sigma: np.ndarray) -> np.ndarray:
+        """(..., L) fitted sigma -> (..., M) gates for markers predicted by the body."""
         o = self.options
-        if sigma is None:
-            return np.full(self.num_markers, o.gate_body)
-        s = np.nan_to_num(sigma[:self.num_markers], nan=0.0)
+        s = np.nan_to_num(sigma[..., :self.num_markers], nan=0.0)
         return np.clip(o.gate_sigmas * s, o.gate_body, o.gate_body_max)
 
     def associate_batch(self, predicted, gates, points, frames: _Frames, idx):
@@ -234,10 +233,10 @@ class Tracker:
 
         observed_prev / observed_prev2: the assigned observed markers one and two frames back
         (B, M, 3), NaN unassigned; body_prev / body_prev2: the fitted body's markers then (prev2
-        NaN at a track's first step); offset: each marker's last seen observed-minus-body offset.
-        A marker seen in both frames moves with its own velocity (constant-velocity model); one
-        seen only in the last frame with the body's motion at its site; an unseen one sits at its
-        body site plus its last offset."""
+        NaN at a track's first step); offset: each marker's smoothed observed-minus-body offset.
+        Every marker is predicted at its body site plus its offset, moved by the body's motion at
+        the site; with ``trajectory_weight`` > 0 a marker seen in the last frame mixes in its own
+        constant-velocity trajectory."""
         o = self.options
         body_motion = np.nan_to_num(body_prev - body_prev2)
         own_motion = observed_prev - observed_prev2
@@ -297,16 +296,15 @@ class Tracker:
                 rows = np.arange(start, min(start + chunk, count)) + h * count
                 hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, trans, fit.sigma
                 hypotheses.body[rows] = self.body_markers(betas, rot, trans)
-                gates[rows] = [self.body_gate(s_) for s_ in fit.sigma]
+                gates[rows] = self.body_gate(fit.sigma)
         all_points = np.concatenate([points] * num_hypotheses)
         for _ in range(self.options.seed_rounds):
             self.associate_batch(hypotheses.body, gates, all_points, hypotheses, rows_all)
             self.fit_assigned(all_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), self.refit)
-            gates = np.stack([self.body_gate(s_) for s_ in hypotheses.sigma])
+            gates = self.body_gate(hypotheses.sigma)
         score = (self.score(hypotheses) - np.clip(hypotheses.residual, 0, 1)).reshape(num_hypotheses, count)
         pick = np.argmax(score, axis=0) * count + np.arange(count)
-        for name in _FIELDS:
-            getattr(frames, name)[idx] = getattr(hypotheses, name)[pick]
+        frames.copy_rows(hypotheses, idx, pick)
 
 
 def _half_turn_about(axis: np.ndarray) -> np.ndarray:
@@ -470,8 +468,7 @@ _STATE_ARRAYS = ("observed", "observed_before", "body", "body_before", "offset",
 
 def start_state(points, frames: "_Frames", rows, offset_smoothing: float = 1.0) -> TrackState:
     """Tracks starting from ``frames``' rows (solved frames, e.g. seeds) with their points."""
-    observed = np.stack([_observed(points[k], frames.assign[r]) for k, r in enumerate(rows)]) if len(rows) else \
-        np.zeros((0, frames.assign.shape[1], 3))
+    observed = observed_markers(points, frames.assign[rows])
     nan = np.full_like(observed, np.nan)
     return TrackState(observed, nan.copy(), frames.body[rows].copy(), nan.copy(), observed - frames.body[rows],
                       frames.rot[rows].copy(), frames.trans[rows].copy(), frames.sigma[rows].copy(), offset_smoothing)
@@ -486,7 +483,7 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     batch = len(points_now)
     predicted, gates = tracker.predict(state.observed, state.observed_before, state.body, state.body_before,
                                        state.offset)
-    sigma_gates = np.stack([tracker.body_gate(s) for s in state.sigma])
+    sigma_gates = tracker.body_gate(state.sigma)
     gates = np.where(gates > tracker.options.gate_tracked, np.maximum(gates, sigma_gates), gates)
     out = _Frames(batch, num_markers, tracker.num_landmarks, state.rot.shape[1])
     out.state = np.asarray(names, dtype=object).copy()
@@ -510,8 +507,7 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
         tracker.seed_frames(points_now[lost], targets, sigma, betas, retry, np.arange(len(lost)),
                             init=None if tracker.options.reacquire_cold else (state.rot[lost], state.trans[lost]))
         better = tracker.score(retry) > tracker.score(out, lost)
-        if better.any():
-            out.copy_rows(_subset_into(retry, batch, lost), lost[better])
+        out.copy_rows(retry, lost[better], np.flatnonzero(better))
     return out
 
 
@@ -541,31 +537,15 @@ def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typica
             old, new = tracker.score(frames, idx), tracker.score(out)
             write = ~frames.done[idx] | (new > old) | ((new == old) & (out.residual < frames.residual[idx]))
         rows = local[write]
-        for name in _FIELDS:
-            getattr(frames, name)[idx[rows]] = getattr(out, name)[rows]
+        frames.copy_rows(out, idx[rows], rows)
         # Each track goes on from the frame's kept result (the other pass's, where that was better).
-        observed_now = np.stack([_observed(points[f], frames.assign[f]) for f in idx])
+        observed_now = observed_markers(points[idx], frames.assign[idx])
         state.advance(active, observed_now, frames, idx)
         if progress is not None and total:
             done_count += len(idx)
             progress(min(done_count, total), total)
         if cancel is not None and cancel.is_set():
             break
-
-
-def _subset_into(part: _Frames, size: int, rows) -> _Frames:
-    """``part``'s rows placed at ``rows`` of a frames object of ``size`` rows."""
-    out = _Frames(size, part.assign.shape[1], part.sigma.shape[1], part.rot.shape[1])
-    for name in _FIELDS:
-        getattr(out, name)[rows] = getattr(part, name)
-    return out
-
-
-def _observed(frame_points: np.ndarray, assign: np.ndarray) -> np.ndarray:
-    out = np.full((len(assign), 3), np.nan)
-    has = assign >= 0
-    out[has] = frame_points[assign[has]]
-    return out
 
 
 def _result(frames: _Frames, betas, typical, network_frames, timings, radius: float, holds=None) -> TrackResult:
@@ -659,7 +639,7 @@ class CausalTracker:
         elif self.state is None:
             self.state = start_state(points[None], out, np.arange(1), tracker.options.offset_smoothing)
         else:
-            self.state.advance(np.arange(1), _observed(points, out.assign[0])[None], out, np.arange(1))
+            self.state.advance(np.arange(1), observed_markers(points[None], out.assign), out, np.arange(1))
         state = str(out.state[0]) if out.done[0] else TRACK_UNUSABLE
         if out.done[0] and not holds and state != TRACK_SEED:
             state = TRACK_LOST
