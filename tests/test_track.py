@@ -245,3 +245,14 @@ def test_row_nanmedian_matches_numpy():
             warnings.simplefilter("ignore", RuntimeWarning)
             expected = np.nanmedian(x, axis=1)
         np.testing.assert_allclose(row_nanmedian(x), expected, equal_nan=True)
+
+
+def test_a_calibration_window_too_short_to_calibrate_still_labels_the_whole_take(example, model):
+    """The opening stretch (0.1 s: too few frames to calibrate) fails to calibrate: the whole take
+    is then labeled once with the layout as given."""
+    take, body, layout, truth = example
+    raw, point_truth = _raw(take.subset(slice(0, 120)), truth[:120])
+    result = solve_take(raw, model, body, layout, options=SolveOptions(calibration_window_s=0.1))
+    assert result.report["mode"] == "tracked" and result.solved.all()
+    assert result.report["tracking"]["frames_holding"] == 120
+    assert labeling_metrics(result.point_labels, point_truth)["f1"] > 0.98

@@ -456,8 +456,9 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
     calibration = None
     betas = opts.betas
     passes = opts.calibration_passes if opts.calibrate else 0
-    for index in range(passes + 1):
-        final = index == passes
+    done_passes = 0
+    final = passes == 0
+    while True:
         span = take.num_frames if final else window
         if cancel is not None and cancel.is_set():
             break
@@ -474,10 +475,11 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
         t0 = time.perf_counter()
         calibrated = _calibrate_subject(take.subset(slice(0, span)), tracked, body, layout, opts)
         timings["calibrate_s"] = timings.get("calibrate_s", 0.0) + time.perf_counter() - t0
+        done_passes += 1
         if calibrated is None:
             if span == take.num_frames:  # the whole take is labeled already
                 break
-            passes = index  # label the whole take once, with what was learned so far
+            final = True  # label the whole take once, with what was learned so far
             continue
         layout, betas, summary = calibrated
         # Markers tracking never assigned: look for them among the leftover points.
@@ -489,6 +491,7 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
         summary["window_frames"] = int(span)
         fitter = _make_fitter(body, layout, opts)
         calibration = _Calibration(betas, summary)
+        final = done_passes >= passes
     return tracked, layout, fitter, calibration
 
 
