@@ -49,6 +49,11 @@ def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bvh", type=Path, help="a folder of .bvh files (searched recursively)")
     parser.add_argument("--bvh-mapping", type=Path, help="mapping JSON for the BVH skeleton (see mappings/*.json)")
     parser.add_argument("--bvh-scale", default="auto", help="BVH units to metres ('auto': cm if the skeleton is > 10 units tall)")
+    parser.add_argument("--bvh-extra", type=Path,
+                        help="a folder of BVH sub-folders in several skeletons (../shared/data/bvh-extra): "
+                             "each folder's mapping, units and up axis come from the folder table")
+    parser.add_argument("--bvh-extra-table", type=Path, default=None,
+                        help="the folder table for --bvh-extra (default training/data/bvh_extra.json)")
     parser.add_argument("--no-sheets", action="store_true", help="skip the contact-sheet PNGs")
 
 
@@ -77,17 +82,17 @@ def _bvh_clip(path: Path, root: Path, mapping, scale, body, fps):
 
 
 def run_prepare(args: argparse.Namespace) -> int:
-    if args.corpus is None and args.amass is None and args.bvh is None:
-        print("prepare: give --corpus, --amass and/or --bvh", file=sys.stderr)
+    if args.corpus is None and args.amass is None and args.bvh is None and args.bvh_extra is None:
+        print("prepare: give --corpus, --amass, --bvh and/or --bvh-extra", file=sys.stderr)
         return 2
-    extra = []
+    extra, skipped = [], []
     if args.amass is not None:
         source_body = None
         if args.source_body:
             from noisetail_addon.core.body import load_body
 
             source_body = load_body(args.source_body)
-        extra += [ExtraClip(str(p), "amass", partial(_amass_clip, p, args.amass, source_body))
+        extra += [ExtraClip(str(p), "amass", partial(_amass_clip, p, args.amass, source_body), origin="amass")
                   for p in sorted(args.amass.rglob("*.npz"))]
     if args.bvh is not None:
         if args.bvh_mapping is None:
@@ -108,11 +113,20 @@ def run_prepare(args: argparse.Namespace) -> int:
             return 2
         # One clip at a time: a file that does not parse, or whose skeleton lacks a joint the
         # mapping names, is reported (report.json "failures", report.md) and the others go on.
-        extra += [ExtraClip(str(p), mapping.tag, partial(_bvh_clip, p, args.bvh, mapping, args.bvh_scale))
+        extra += [ExtraClip(str(p), mapping.tag, partial(_bvh_clip, p, args.bvh, mapping, args.bvh_scale), origin="bvh")
                   for p in sorted(args.bvh.rglob("*.bvh"))]
+    if args.bvh_extra is not None:
+        from . import bvh_extra
+
+        try:
+            clips, skipped = bvh_extra.extra_clips(args.bvh_extra, args.bvh_extra_table or bvh_extra.TABLE)
+        except (OSError, ValueError, KeyError) as exc:  # a folder without a table row, a bad mapping
+            print(f"prepare: cannot use --bvh-extra {args.bvh_extra}: {exc}", file=sys.stderr)
+            return 2
+        extra += clips
     report = prepare(args.out, corpus_dir=args.corpus, fps=args.fps, limit=args.limit,
                      exclude_inverted=args.inverted == "exclude", seed=args.seed, extra_clips=extra,
-                     sheets=not args.no_sheets)
+                     sheets=not args.no_sheets, skipped=skipped)
     tot = report["totals"]
     not_prepared = f", {tot['failed_to_read']} not prepared (unreadable or unmapped)" if tot["failed_to_read"] else ""
     print(f"{tot['passed']}/{tot['files']} clips passed{not_prepared}, {tot['usable_minutes']:.1f} usable minutes; "

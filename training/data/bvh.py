@@ -5,12 +5,15 @@ A user's own BVH library is retargeted with a mapping JSON they provide (the lay
 Supported: any Tait-Bryan rotation channel order per joint (intrinsic, in channel order, degrees),
 position channels on the root; position channels on other joints are ignored (BVH exporters write
 them equal to the offsets). ``End Site`` blocks become end sites named ``<joint>_end``. The file is
-assumed Y-up (the BVH convention); ``scale`` converts its units to metres (``"auto"`` takes
-centimetres when the skeleton is taller than 10 units).
+assumed Y-up (the BVH convention) unless ``up_axis="z"`` (a Z-up file, e.g. AnimatedDrawings'
+``fair1``: it is turned -90 degrees about X so that its +Z becomes +Y and its -Y becomes +Z);
+``scale`` converts its units to metres (``"auto"`` takes centimetres when the skeleton is taller
+than 10 units in its up axis).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +28,8 @@ AUTO_CENTIMETRE_HEIGHT = 10.0
 CENTIMETRE = 0.01
 ROOT_POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 WRITE_ROTATION_ORDER = "ZXY"
+# File axes -> Y-up axes (a proper rotation: left stays left). Z-up: (x, y, z) -> (x, z, -y).
+UP_AXIS_ROTATION = {"y": np.eye(3), "z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])}
 
 
 class BVHError(ValueError):
@@ -65,21 +70,38 @@ def _tokens(text: str):
         yield from line.split()
 
 
-def read_bvh(path: str | Path, scale: float | str = "auto") -> SourceMotion:
-    """Parse a BVH file into a SourceMotion (rotations relative to the offsets' zero pose).
+def read_bvh(path: str | Path, scale: float | str = "auto", up_axis: str = "y") -> SourceMotion:
+    """Parse a BVH file into a SourceMotion (rotations relative to the offsets' zero pose), Y-up
+    (``up_axis``: the file's up axis, ``"y"`` or ``"z"``).
 
     A file that is not valid BVH raises ``BVHError`` (a ``ValueError``) naming the file and what is
     wrong, whatever the defect (truncated, a stray brace, a non-number, not text)."""
     path = Path(path)
+    if up_axis not in UP_AXIS_ROTATION:
+        raise ValueError(f"up_axis must be one of {sorted(UP_AXIS_ROTATION)}, not '{up_axis}'")
     try:
-        return _read_bvh(path, scale)
+        motion = _read_bvh(path, scale, up_axis)
     except BVHError:
         raise
     except (ValueError, IndexError, KeyError) as exc:  # a malformed token the parser did not expect
         raise BVHError(f"{path}: malformed BVH ({type(exc).__name__}: {exc})") from exc
+    return to_y_up(motion, up_axis)
 
 
-def _read_bvh(path: Path, scale: float | str) -> SourceMotion:
+def to_y_up(motion: SourceMotion, up_axis: str) -> SourceMotion:
+    """The motion in Y-up axes: offsets, end sites and root path turned by R, every local rotation
+    conjugated (R L R^T), so that world rotations become R G R^T and positions R p."""
+    rot = UP_AXIS_ROTATION[up_axis]
+    if up_axis == "y":
+        return motion
+    local = quaternion_to_matrix(motion.rotations)
+    rotations = matrix_to_quaternion(rot @ local @ rot.T)
+    return replace(motion, offsets=motion.offsets @ rot.T, root_translation=motion.root_translation @ rot.T,
+                   rotations=rotations, end_sites={k: (p, rot @ o) for k, (p, o) in motion.end_sites.items()},
+                   meta={**motion.meta, "up_axis": up_axis})
+
+
+def _read_bvh(path: Path, scale: float | str, up_axis: str = "y") -> SourceMotion:
     tokens = list(_tokens(path.read_text()))
     pos = 0
 
@@ -161,7 +183,8 @@ def _read_bvh(path: Path, scale: float | str) -> SourceMotion:
     if scale == "auto":
         identity = np.broadcast_to(np.eye(3), (1, len(names), 3, 3))
         _, rest = forward_kinematics(identity, offsets, np.asarray(parents), np.zeros((1, 3)))
-        scale = CENTIMETRE if np.ptp(rest[0, :, 1]) > AUTO_CENTIMETRE_HEIGHT else 1.0
+        up = "xyz".index(up_axis)
+        scale = CENTIMETRE if np.ptp(rest[0, :, up]) > AUTO_CENTIMETRE_HEIGHT else 1.0
     scale = float(scale)
     return SourceMotion(
         joint_names=tuple(names), parents=np.asarray(parents, dtype=np.int64), offsets=offsets * scale,

@@ -56,16 +56,19 @@ class ClipRecord:
     measures: dict
     retarget_info: dict = field(default_factory=dict)
     view: ClipView | None = None
+    origin: str = "cmu"  # where the input came from: the corpus, or an extra input's folder
 
 
 @dataclass
 class ExtraClip:
     """An input other than the corpus (an AMASS file, a BVH of a user's library): ``make(body, fps)
-    -> (Retargeted, CorpusEntry)``; ``source`` and ``tag`` name it in the report when it fails."""
+    -> (Retargeted, CorpusEntry)``; ``source`` and ``tag`` name it in the report when it fails;
+    ``origin`` groups it in the report's minutes per source (``bvh-extra/accad_female1``)."""
 
     source: str
     tag: str
     make: Callable
+    origin: str = "extra"
 
     def __call__(self, body: BodyModel, fps: float):
         return self.make(body, fps)
@@ -111,7 +114,7 @@ def load_prepared(path: str | Path) -> dict:
 
 
 def finish_clip(result: Retargeted, entry: CorpusEntry, body: BodyModel, out_dir: Path,
-                exclude_inverted: bool, extra: dict | None = None) -> ClipRecord:
+                exclude_inverted: bool, extra: dict | None = None, origin: str = "cmu") -> ClipRecord:
     """Check one retargeted clip, write it if it passed, and describe it."""
     source_hips = None
     if result.source_joints is not None and "left_hip" in result.source_names:
@@ -135,7 +138,7 @@ def finish_clip(result: Retargeted, entry: CorpusEntry, body: BodyModel, out_dir
                     result.trans.astype(np.float32),
                     None if result.source_joints is None else result.source_joints.astype(np.float32),
                     result.source_names)
-    return ClipRecord(entry, out_file, check.passed, check.reasons, check.measures, info, view)
+    return ClipRecord(entry, out_file, check.passed, check.reasons, check.measures, info, view, origin)
 
 
 def select_round_robin(entries: list[CorpusEntry], limit: int | None) -> list[CorpusEntry]:
@@ -169,12 +172,15 @@ def prepare_corpus_clip(entry: CorpusEntry, corpus_dir: Path, body: BodyModel, f
 
 def prepare(out_dir: str | Path, corpus_dir: str | Path | None = None, fps: float = DEFAULT_FPS,
             limit: int | None = None, exclude_inverted: bool = False, seed: int = DEFAULT_SEED,
-            extra_clips=(), sheets: bool = True, body: BodyModel | None = None) -> dict:
+            extra_clips=(), sheets: bool = True, body: BodyModel | None = None, skipped=()) -> dict:
     """Run the whole preparation; returns the report dict (also written to ``report.json``).
 
     ``extra_clips``: callables ``(body, fps) -> (Retargeted, CorpusEntry)`` for inputs other than
     the corpus (AMASS files, a user's BVH library; ``ExtraClip`` names one in the report); they go
-    through the same checks and splits.
+    through the same checks and splits. The corpus's takes are dealt to the splits first, exactly as
+    in a corpus-only run, so adding extra inputs never moves a corpus clip to another split; the
+    extra inputs' own takes are dealt after them, per origin (each source gets its ~80/10/10).
+    ``skipped``: inputs not prepared on purpose (``{file, tag, error}``), listed with the failures.
 
     A clip that cannot be read or retargeted (a malformed file, a skeleton without a joint its
     mapping names, any other error of that one clip) is listed in the report's ``failures`` with the
@@ -184,7 +190,9 @@ def prepare(out_dir: str | Path, corpus_dir: str | Path | None = None, fps: floa
     out_dir.mkdir(parents=True, exist_ok=True)
     body = body or load_body()
     records: list[ClipRecord] = []
-    failures: list[dict] = []
+    failures: list[dict] = [dict(s) for s in skipped]
+    for s in failures:
+        print(f"prepare: not prepared {s['file']}: {s['error']}", file=sys.stderr, flush=True)
     if corpus_dir is not None:
         corpus_dir = Path(corpus_dir)
         entries = select_round_robin(read_manifest(corpus_dir), limit)
@@ -199,14 +207,16 @@ def prepare(out_dir: str | Path, corpus_dir: str | Path | None = None, fps: floa
     for make in extra_clips:
         try:
             result, entry = make(body, fps)
-            records.append(finish_clip(result, entry, body, out_dir, exclude_inverted))
+            records.append(finish_clip(result, entry, body, out_dir, exclude_inverted,
+                                       origin=str(getattr(make, "origin", "extra"))))
         except Exception as exc:  # noqa: BLE001 - one clip's failure must not end the run
             _note_failure(failures, str(getattr(make, "source", make)), str(getattr(make, "tag", "?")), exc)
 
     passed = [r for r in records if r.passed]
     groups = take_groups([r.entry for r in passed])
     file_groups = {r.out_file: groups[r.entry.file] for r in passed}
-    splits = make_splits(file_groups, {r.out_file: r.entry.clip for r in passed}, seed=seed)
+    later = {r.out_file: r.origin for r in passed if r.origin != "cmu"}
+    splits = make_splits(file_groups, {r.out_file: r.entry.clip for r in passed}, seed=seed, later=later)
     (out_dir / "splits.json").write_text(json.dumps({"seed": seed, "by": "take (CMU clip id and aliases)",
                                                      **splits, "groups": file_groups}, indent=1))
     sheet_files = render_contact_sheets(body, records, out_dir) if sheets and records else []
@@ -253,7 +263,15 @@ def build_report(records: list[ClipRecord], failures: list[dict], splits: dict, 
         else:
             t["excluded"] += 1
             t["excluded_minutes"] = round(t["excluded_minutes"] + minutes, 3)
-    clips = [{"file": r.out_file if r.passed else None, "source_file": r.entry.file, "tag": r.entry.tag, "clip_id": r.entry.clip,
+    sources: dict[str, dict] = {}
+    for r in records:
+        s = sources.setdefault(r.origin, {"files": 0, "passed": 0, "usable_minutes": 0.0, "excluded_minutes": 0.0})
+        s["files"] += 1
+        s["passed"] += int(r.passed)
+        key = "usable_minutes" if r.passed else "excluded_minutes"
+        s[key] = round(s[key] + r.measures.get("seconds", 0.0) / 60, 3)
+    clips = [{"file": r.out_file if r.passed else None, "source_file": r.entry.file, "tag": r.entry.tag,
+              "origin": r.origin, "clip_id": r.entry.clip,
               "description": r.entry.description, "passed": r.passed, "reasons": r.reasons,
               **r.measures, **{k: v for k, v in r.retarget_info.items() if k != "missing_joints"}}
              for r in records]
@@ -264,6 +282,7 @@ def build_report(records: list[ClipRecord], failures: list[dict], splits: dict, 
                    "excluded": sum(not r.passed for r in records), "failed_to_read": len(failures),
                    "usable_minutes": round(sum(t["usable_minutes"] for t in tags.values()), 2)},
         "tags": tags,
+        "sources": sources,
         "splits": {k: len(v) for k, v in splits.items()},
         "contact_sheets": sheets,
         "failures": failures,
@@ -282,6 +301,10 @@ def report_markdown(report: dict) -> str:
     for tag, t in sorted(report["tags"].items()):
         lines.append(f"| {tag} | {t['files']} | {t['passed']} | {t['excluded']} | {t['usable_minutes']:.2f} | "
                      f"{t['excluded_minutes']:.2f} | {', '.join(t['missing_joints'])} |")
+    if len(report.get("sources", {})) > 1:
+        lines += ["", "| source | files | passed | usable min | excluded min |", "|---|---|---|---|---|"]
+        for name, s in sorted(report["sources"].items()):
+            lines.append(f"| {name} | {s['files']} | {s['passed']} | {s['usable_minutes']:.2f} | {s['excluded_minutes']:.2f} |")
     lines += ["", f"Splits (files): " + ", ".join(f"{k} {v}" for k, v in report["splits"].items()), ""]
     excluded = [c for c in report["clips"] if not c["passed"]]
     if excluded:
@@ -289,7 +312,7 @@ def report_markdown(report: dict) -> str:
         lines += [f"| {c['source_file']} | {'; '.join(c['reasons'])} |" for c in excluded]
         lines.append("")
     if report["failures"]:
-        lines += ["## Not prepared (unreadable, or the mapping does not fit the skeleton)", ""]
+        lines += ["## Not prepared (unreadable, the mapping does not fit the skeleton, or skipped)", ""]
         lines += [f"- {f['file']} ({f['tag']}): {f['error']}" for f in report["failures"]] + [""]
     inverted = [c for c in report["clips"] if c.get("inverted_frames")]
     if inverted:

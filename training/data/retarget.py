@@ -39,6 +39,9 @@ from noisetail_addon.core.rotations import axis_angle_to_matrix, matrix_to_axis_
 from .skeleton import SourceMotion
 
 MAPPINGS_DIR = Path(__file__).resolve().parent / "mappings"
+# Skeletons of inputs beyond the shared corpus (``bvh_extra.py``): loadable by tag, but not listed
+# by ``list_mappings`` (which lists the corpus's own conventions).
+EXTRA_MAPPINGS = "bvh_extra"
 NUM_JOINTS = len(SMPL_JOINT_NAMES)
 JOINT_INDEX = {name: j for j, name in enumerate(SMPL_JOINT_NAMES)}
 CHILDREN = {j: [c for c in range(NUM_JOINTS) if SMPL_PARENTS[c] == j] for j in range(NUM_JOINTS)}
@@ -169,6 +172,8 @@ class Mapping:
         path = Path(tag_or_path)
         if not path.suffix:
             path = MAPPINGS_DIR / f"{tag_or_path}.json"
+            if not path.exists() and (MAPPINGS_DIR / EXTRA_MAPPINGS / f"{tag_or_path}.json").exists():
+                path = MAPPINGS_DIR / EXTRA_MAPPINGS / f"{tag_or_path}.json"
         return cls.from_dict(json.loads(path.read_text()), str(path))
 
     @property
