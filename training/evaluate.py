@@ -13,6 +13,8 @@ Printed: the metrics table (``training.metrics``: RMSE, JPE, PCK1/3/7, rmse3 for
 all) and inference time. JSON keys: ``markers``/``joints``/``all`` -> {rmse_mm, jpe_mm, pck1, pck3,
 pck7, rmse3, samples, landmarks}, ``frames``, ``inference_ms`` {per_frame_batched, batch,
 batch1_median, batch1_p99, threads}, ``sigma`` (how well the predicted spread ranks the errors),
+``labeling`` (``training.metrics.labeling_metrics``: the share of real marker points the predicted
+markers label right, ghosts labeled, and for a point model its own assignment's accuracy),
 ``model``, ``bench``, ``preset``.
 """
 
@@ -27,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from noisetail_addon.core.infer import LandmarkModel
-from training.metrics import format_table, landmark_errors_mm, landmark_metrics
+from training.metrics import format_table, labeling_metrics, landmark_errors_mm, landmark_metrics
 
 
 def load_bench(directory: str | Path, frames: int | None = None) -> tuple[dict, dict]:
@@ -91,6 +93,15 @@ def evaluate(model_path: str | Path, bench_dir: str | Path, threads: int = 2, ba
         latencies.append(time.perf_counter() - t0)
     lat = np.asarray(latencies) * 1e3 if latencies else np.array([np.nan])
     errors = landmark_errors_mm(pred, gt)
+    labeling = None
+    if "cloud_labels" in arrays:  # which model marker each cloud point truly is (-1: ghost/empty)
+        input_labels = [str(x) for x in meta["layout"].get("input_labels", bench_labels[:meta["layout"]["num_markers"]])]
+        model_marker = {label: i for i, label in enumerate(model.labels[:model.num_markers])}
+        lookup = np.array([model_marker.get(label, -1) for label in input_labels] + [-1])
+        point_marker = lookup[np.where(arrays["cloud_labels"] >= 0, arrays["cloud_labels"], len(input_labels))]
+        masked_cloud = np.where(np.asarray(mask, bool)[..., None], cloud, np.nan)
+        labeling = labeling_metrics(est.markers, masked_cloud, point_marker,
+                                    assignment=None if est.assignment is None else est.assignment[:, :model.num_markers])
     report = {
         "model": str(model_path), "bench": str(bench_dir), "preset": meta.get("preset"), "split": meta.get("split"),
         "frames": int(len(cloud)), **metrics,
@@ -98,9 +109,10 @@ def evaluate(model_path: str | Path, bench_dir: str | Path, threads: int = 2, ba
                          "batch1_median": float(np.median(lat)), "batch1_p99": float(np.percentile(lat, 99)),
                          "threads": threads},
         "sigma": sigma_quality(errors, 1e3 * est.sigma_rms[:, model_idx]),
+        "labeling": labeling,
         "landmarks": {"shared": int(len(model_idx)), "markers": int(num_markers),
                       "model": len(model.labels), "bench": len(bench_labels)},
-        "model_info": {"layout": model.metadata.layout, "resolution": model.resolution,
+        "model_info": {"layout": model.metadata.layout, "resolution": model.resolution, "input": model.metadata.input_kind,
                        "quantization": model.metadata.quantization},
     }
     return report
@@ -123,6 +135,12 @@ def main(argv=None) -> int:
     inf = report["inference_ms"]
     print(f"inference: {inf['per_frame_batched']:.2f} ms/frame at batch {inf['batch']}, batch 1 "
           f"{inf['batch1_median']:.2f} ms median / {inf['batch1_p99']:.2f} ms p99, {inf['threads']} threads")
+    if report.get("labeling"):
+        lab = report["labeling"]
+        own = f", own assignment {100 * lab['assignment_accuracy']:.1f} %" if "assignment_accuracy" in lab else ""
+        print(f"labeling: {100 * lab['accuracy']:.1f} % of {lab['marker_points']} marker points labeled right "
+              f"(gated assignment, {100 * lab['gate_m']:.0f} cm){own}; {100 * lab['ghost_labeled']:.1f} % of "
+              f"{lab['ghost_points']} ghosts labeled")
     if report["sigma"]:
         s = report["sigma"]
         print(f"sigma: Spearman(sigma, error) {s['spearman']:.2f}; median error {s['median_error_confident_half_mm']:.1f} mm "

@@ -34,12 +34,17 @@ import torch
 
 from noisetail_addon import __version__
 from noisetail_addon.core import render
-from training.models import ExportWrapper, LandmarkNet, ModelSpec, build_model, gflops
+from training.models import ExportWrapper, LandmarkNet, ModelSpec, PointConfig, PointExportWrapper, build_model, gflops
 
 MODEL_FORMAT = "noisetail-landmarks-1"
 DEFAULT_OPSET = 17
 INPUT_NAME = "depth"
 OUTPUT_NAMES = ("landmarks_norm", "sigma_norm")
+# The point-attention family's graph: the normalized cloud and its mask in, the landmarks, their
+# spreads and each landmark's assignment over the points (last column: no point) out.
+POINT_INPUT_NAMES = ("points", "mask")
+POINT_OUTPUT_NAMES = ("landmarks_norm", "sigma_norm", "assignment")
+EXAMPLE_POINTS = 48  # the traced example's point count (the exported axis is dynamic)
 METADATA_KEYS = (
     "noisetail.format",           # MODEL_FORMAT
     "noisetail.version",          # NoiseTail version that exported it
@@ -52,6 +57,7 @@ METADATA_KEYS = (
     "noisetail.model",            # JSON: UNetConfig
     "noisetail.training",         # JSON: training data, config, epochs, wall time, machine, metrics
     "noisetail.io",               # JSON: input/output names and units
+    "noisetail.input",            # "depth" (UNet) or "points" (point attention; absent = depth)
 )
 
 
@@ -65,42 +71,61 @@ def normalization_constants() -> dict:
 
 def build_metadata(spec: ModelSpec, training: dict | None = None, render_config: render.RenderConfig | None = None
                    ) -> dict[str, str]:
-    rc = render_config or render.RenderConfig(resolution=spec.config.resolution)
-    if rc.resolution != spec.config.resolution:
-        raise ValueError(f"render resolution {rc.resolution} != model resolution {spec.config.resolution}")
-    io_doc = {"input": {INPUT_NAME: "(B, 2, R, R) float32 normalized depth, views " + ",".join(render.VIEW_NAMES)},
-              "outputs": {OUTPUT_NAMES[0]: "(B, L, 3) normalized cube coordinates",
-                          OUTPUT_NAMES[1]: "(B, L, 3) heatmap standard deviation per axis, normalized units"},
-              "denormalize": "world = (landmarks_norm - cube_centre) * scale + centre; sigma_world = sigma_norm * scale",
-              "gflop": round(gflops(spec.config, spec.num_landmarks), 4)}
+    points = isinstance(spec.config, PointConfig)
+    if points:  # no views: the normalized cloud is the input (core.render.normalized_cloud)
+        rc_doc = {"resolution": 0, "splat_radius": 0.0}
+        io_doc = {"input": {POINT_INPUT_NAMES[0]: "(B, N, 3) float32 normalized cloud, 0 where masked",
+                            POINT_INPUT_NAMES[1]: "(B, N) float32, 1 = a real point"},
+                  "outputs": {POINT_OUTPUT_NAMES[0]: "(B, L, 3) normalized cube coordinates",
+                              POINT_OUTPUT_NAMES[1]: "(B, L, 3) assignment spread per axis, normalized units",
+                              POINT_OUTPUT_NAMES[2]: "(B, L, N + 1) soft assignment of each landmark over the "
+                                                     "points; the last column: no point"}}
+    else:
+        rc = render_config or render.RenderConfig(resolution=spec.config.resolution)
+        if rc.resolution != spec.config.resolution:
+            raise ValueError(f"render resolution {rc.resolution} != model resolution {spec.config.resolution}")
+        rc_doc = {"resolution": rc.resolution, "splat_radius": rc.radius}
+        io_doc = {"input": {INPUT_NAME: "(B, 2, R, R) float32 normalized depth, views " + ",".join(render.VIEW_NAMES)},
+                  "outputs": {OUTPUT_NAMES[0]: "(B, L, 3) normalized cube coordinates",
+                              OUTPUT_NAMES[1]: "(B, L, 3) heatmap standard deviation per axis, normalized units"}}
+    io_doc["denormalize"] = "world = (landmarks_norm - cube_centre) * scale + centre; sigma_world = sigma_norm * scale"
+    io_doc["gflop"] = round(gflops(spec.config, spec.num_landmarks), 4)
     return {
         "noisetail.format": MODEL_FORMAT,
         "noisetail.version": __version__,
         "noisetail.layout": spec.layout,
         "noisetail.landmark_labels": json.dumps(list(spec.landmark_labels)),
         "noisetail.num_markers": str(int(spec.num_markers)),
-        "noisetail.resolution": str(int(spec.config.resolution)),
-        "noisetail.render": json.dumps({"resolution": rc.resolution, "splat_radius": rc.radius}),
+        "noisetail.resolution": str(int(rc_doc["resolution"])),
+        "noisetail.render": json.dumps(rc_doc),
         "noisetail.normalization": json.dumps(normalization_constants()),
         "noisetail.model": json.dumps(spec.config.to_dict()),
         "noisetail.training": json.dumps(training or {}),
         "noisetail.io": json.dumps(io_doc),
+        "noisetail.input": "points" if points else "depth",
     }
 
 
-def onnx_bytes(net: LandmarkNet, opset: int = DEFAULT_OPSET, batch: int = 1) -> bytes:
+def onnx_bytes(net, opset: int = DEFAULT_OPSET, batch: int = 1) -> bytes:
     """The traced graph (TorchScript exporter: torch 2.13's dynamo exporter needs onnxscript, and
-    this graph has no control flow), batch dimension dynamic."""
-    wrapper = ExportWrapper(net).eval()
-    res = net.config.resolution
-    example = torch.zeros(batch, render.NUM_VIEWS, res, res)
+    this graph has no control flow), batch dimension (and a point model's point count) dynamic."""
+    if isinstance(net.config, PointConfig):
+        wrapper = PointExportWrapper(net).eval()
+        example = (torch.rand(batch, EXAMPLE_POINTS, 3), torch.ones(batch, EXAMPLE_POINTS))
+        names, outputs = list(POINT_INPUT_NAMES), list(POINT_OUTPUT_NAMES)
+        axes = {names[0]: {0: "batch", 1: "points"}, names[1]: {0: "batch", 1: "points"},
+                outputs[0]: {0: "batch"}, outputs[1]: {0: "batch"}, outputs[2]: {0: "batch", 2: "slots"}}
+    else:
+        wrapper = ExportWrapper(net).eval()
+        res = net.config.resolution
+        example = (torch.zeros(batch, render.NUM_VIEWS, res, res),)
+        names, outputs = [INPUT_NAME], list(OUTPUT_NAMES)
+        axes = {INPUT_NAME: {0: "batch"}, OUTPUT_NAMES[0]: {0: "batch"}, OUTPUT_NAMES[1]: {0: "batch"}}
     buffer = io.BytesIO()
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # the legacy-exporter deprecation notice, tracer warnings
-        torch.onnx.export(wrapper, (example,), buffer, dynamo=False, opset_version=opset, input_names=[INPUT_NAME],
-                          output_names=list(OUTPUT_NAMES), do_constant_folding=True,
-                          dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAMES[0]: {0: "batch"},
-                                        OUTPUT_NAMES[1]: {0: "batch"}})
+        torch.onnx.export(wrapper, example, buffer, dynamo=False, opset_version=opset, input_names=names,
+                          output_names=outputs, do_constant_folding=True, dynamic_axes=axes)
     return buffer.getvalue()
 
 
@@ -275,13 +300,59 @@ def _metrics_table(evaluations: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def architecture_description(cfg) -> dict:
+    """The model card's method, architecture and input/output rows for a config of either family."""
+    if isinstance(cfg, PointConfig):
+        return {
+            "method": ("Point attention (NoiseTail's second family beside the paper's UNet, \"Noise-in, Bias-out\", "
+                       "Albanis et al. 2023): each point of the normalized cloud a token, self-attention over the "
+                       "points, one learned query per landmark, and per landmark a soft assignment over the points "
+                       "(plus a no-point slot) and an offset: landmark = attention-weighted mean of the points + offset."),
+            "architecture": (f"point attention, width {cfg.width}, {cfg.heads} heads, {cfg.encoder_layers} encoder + "
+                             f"{cfg.decoder_layers} decoder blocks, Fourier features of {cfg.fourier} octaves"),
+            "input_doc": "`points` (B, N, 3) normalized cloud and `mask` (B, N) (`core.render.normalized_cloud`), "
+                         "any N",
+            "outputs_doc": "`landmarks_norm`, `sigma_norm` (B, L, 3), normalized; `assignment` (B, L, N + 1); "
+                           "world = (n - 0.5) * scale + centre",
+            "render_note": "", "spread_name": "assignment",
+        }
+    return {
+        "method": ("Method: \"Noise-in, Bias-out: Balanced and Real-time MoCap Solving\" (Albanis et al. 2023): two "
+                   "orthographic depth views, a UNet predicting one heatmap per landmark and view, spatial softmax, "
+                   "centre of mass, marginal fusion of the views."),
+        "architecture": (f"UNet, {cfg.resolution} x {cfg.resolution} input, widths {'-'.join(map(str, cfg.widths))}, "
+                         f"decoder {'-'.join(map(str, cfg.decoder))} ({cfg.decoder_convs} conv/block), "
+                         f"norm order {cfg.norm_order}"),
+        "input_doc": "`depth` (B, 2, R, R): views xy and yz of the normalized cloud (`noisetail_addon/core/render`)",
+        "outputs_doc": "`landmarks_norm`, `sigma_norm` (B, L, 3), normalized; world = (n - 0.5) * scale + centre",
+        "render_note": ", rendering", "spread_name": "heatmap",
+    }
+
+
+def corpus_credits(corpus) -> str:
+    """Credits of the motion beyond CMU's that a prepared corpus holds (its ``report.json`` sources)."""
+    if not corpus:
+        return ""
+    report = Path(corpus) / "report.json"
+    try:
+        text = report.read_text()
+    except OSError:
+        return ""
+    lines = []
+    if "accad" in text.lower():
+        lines.append("Motion from the Open Motion Project by ACCAD/The Ohio State University (CC BY 3.0).")
+    if "animated_drawings" in text.lower():
+        lines.append("Motion from Meta's AnimatedDrawings (MIT licence).")
+    return "".join("\n\n" + line for line in lines)
+
+
 def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, evaluations: list[dict] | None = None,
                      bench: dict | None = None, opset: int = DEFAULT_OPSET, quantization: str = "none") -> Path:
     """Fill ``assets/models/MODEL_CARD_TEMPLATE.md`` from a checkpoint summary and evaluation reports."""
     from string import Template
 
     cfg = spec.config
-    wall = summary.get("wall_time_s")
+    wall, cpu = summary.get("wall_time_s"), summary.get("cpu_time_s")
     speed = "(run `python -m noisetail_addon bench --model M.onnx --json B.json` and pass `--bench-json B.json`)"
     if bench:
         lat, thr = bench["latency_batch1_ms"], bench["throughput"]
@@ -293,13 +364,14 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
     values = {
         "model_file": model_file, "num_landmarks": spec.num_landmarks, "layout": spec.layout,
         "num_markers": spec.num_markers, "num_joints": spec.num_landmarks - spec.num_markers, "opset": opset,
-        "version": __version__, "resolution": cfg.resolution, "widths": "-".join(map(str, cfg.widths)),
-        "decoder": "-".join(map(str, cfg.decoder)) + f" ({cfg.decoder_convs} conv/block)",
-        "norm_order": cfg.norm_order, "gflop": f"{gflops(cfg, spec.num_landmarks):.3f}", "quantization": quantization,
+        "version": __version__, **architecture_description(cfg),
+        "gflop": f"{gflops(cfg, spec.num_landmarks):.3f}", "quantization": quantization,
         "config": summary.get("config"), "corpus": summary.get("corpus") or "random poses (no corpus)",
         "preset": summary.get("preset"), "samples_seen": summary.get("samples_seen"),
         "epochs": f"{summary.get('epochs', 0):.2f}", "epoch_samples": summary.get("epoch_samples", "?"),
         "wall_time": f"{wall / 3600:.2f} h ({wall:.0f} s)" if isinstance(wall, (int, float)) else "?",
+        "cpu_time": f"{cpu / 60:.0f} CPU-minutes (process CPU time, all threads)" if isinstance(cpu, (int, float)) else "?",
+        "extra_credits": corpus_credits(summary.get("corpus")),
         "machine": summary.get("machine"), "val_set": summary.get("val_set"), "best_step": best.get("step"),
         "metrics_table": _metrics_table(evaluations or []), "speed": speed,
     }
@@ -308,18 +380,25 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
     return Path(path)
 
 
-def parity_error(net: LandmarkNet, path: str | Path, batch: int = 3, seed: int = 0) -> float:
-    """max |torch - ORT| over both outputs on random sparse depth maps (normalized units)."""
+def parity_error(net, path: str | Path, batch: int = 3, seed: int = 0) -> float:
+    """max |torch - ORT| over all outputs on random inputs (normalized units): sparse depth maps
+    for a UNet; clouds of a point count other than the traced one, some points masked, for a point model."""
     import onnxruntime as ort
 
     gen = torch.Generator().manual_seed(seed)
-    res = net.config.resolution
-    depth = torch.rand(batch, render.NUM_VIEWS, res, res, generator=gen)
-    depth = depth * (torch.rand(depth.shape, generator=gen) < 0.05)  # sparse, like rendered markers
+    if isinstance(net.config, PointConfig):
+        count = EXAMPLE_POINTS + 5
+        inputs = (torch.rand(batch, count, 3, generator=gen), (torch.rand(batch, count, generator=gen) > 0.2).float())
+        wrapper, names, outputs = PointExportWrapper(net.eval()), POINT_INPUT_NAMES, POINT_OUTPUT_NAMES
+    else:
+        res = net.config.resolution
+        depth = torch.rand(batch, render.NUM_VIEWS, res, res, generator=gen)
+        inputs = (depth * (torch.rand(depth.shape, generator=gen) < 0.05),)  # sparse, like rendered markers
+        wrapper, names, outputs = ExportWrapper(net.eval()), (INPUT_NAME,), OUTPUT_NAMES
     with torch.no_grad():
-        ref = ExportWrapper(net.eval())(depth)
+        ref = wrapper(*inputs)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got = session.run(list(OUTPUT_NAMES), {INPUT_NAME: depth.numpy()})
+    got = session.run(list(outputs), {name: x.numpy() for name, x in zip(names, inputs)})
     return max(float(np.abs(g - r.numpy()).max()) for g, r in zip(got, ref))
 
 

@@ -78,3 +78,48 @@ def format_table(metrics: dict, title: str | None = None) -> str:
         lines.append(f"{group:8s} {m['rmse_mm']:8.1f} {m['jpe_mm']:8.1f} {100 * m['pck1']:7.2f} "
                      f"{100 * m['pck3']:7.2f} {100 * m['pck7']:7.2f} {m['rmse3']:7.2f} {m['samples']:7d}")
     return "\n".join(lines)
+
+
+# Gate of the labeling metric: a predicted marker claims a cloud point only within this distance
+# (the tracking solve's gate for a marker seen in the last frame is 5 cm; a single-frame model
+# gets twice that).
+LABEL_GATE_M = 0.10
+
+
+def labeling_metrics(pred_markers: np.ndarray, cloud: np.ndarray, cloud_marker: np.ndarray,
+                     gate: float = LABEL_GATE_M, assignment: np.ndarray | None = None) -> dict:
+    """How well predicted markers label the raw cloud, the same for every model family.
+
+    ``pred_markers`` (F, M, 3) metres; ``cloud`` (F, P, 3) with NaN for empty slots; ``cloud_marker``
+    (F, P): the index (into the M predicted markers) of the marker each point truly is, -1 for a
+    ghost or an empty slot. Each frame's predicted markers take points by a gated optimal assignment
+    (``core.track.associate``, what the solve's labeling does), so a point gets at most one label.
+    ``accuracy``: share of real marker points that get their own label (the ones left unlabeled
+    or mislabeled count against it); ``ghost_labeled``: share of ghost points given a label.
+    ``assignment`` (F, M, P + 1), a point model's own soft assignment: adds ``assignment_accuracy``,
+    the share of real marker points whose marker's argmax is that point."""
+    from noisetail_addon.core.track.associate import associate
+
+    pred_markers, cloud = np.asarray(pred_markers, np.float64), np.asarray(cloud, np.float64)
+    real = correct = ghosts = ghosts_labeled = own_correct = 0
+    for f in range(len(cloud)):
+        present = np.isfinite(cloud[f]).all(-1)
+        truth = np.where(present, cloud_marker[f], -2)
+        point_of_marker = associate(pred_markers[f], cloud[f], gate).point_of_marker
+        label_of_point = np.full(len(cloud[f]), -1)
+        ok = point_of_marker >= 0
+        label_of_point[point_of_marker[ok]] = np.flatnonzero(ok)
+        is_real = truth >= 0
+        real += int(is_real.sum())
+        correct += int((label_of_point[is_real] == truth[is_real]).sum())
+        is_ghost = present & (truth == -1)
+        ghosts += int(is_ghost.sum())
+        ghosts_labeled += int((label_of_point[is_ghost] >= 0).sum())
+        if assignment is not None:
+            best = np.asarray(assignment[f])[:, :-1].argmax(-1)  # (M,) each marker's most likely point
+            own_correct += int(sum(best[m] == p for p, m in enumerate(truth) if m >= 0))
+    out = {"accuracy": correct / max(real, 1), "ghost_labeled": ghosts_labeled / max(ghosts, 1),
+           "marker_points": real, "ghost_points": ghosts, "gate_m": gate}
+    if assignment is not None:
+        out["assignment_accuracy"] = own_correct / max(real, 1)
+    return out

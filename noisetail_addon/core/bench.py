@@ -73,9 +73,14 @@ def run_bench(model_path: str | Path | None = None, threads: int = DEFAULT_THREA
     for i in range(frames):
         frame = clouds[i % len(clouds)]
         start = time.perf_counter()
-        depth, params = model.prepare(frame[None])
-        mid = time.perf_counter()
-        lm, sg = model.run_depth(depth)
+        if model.is_point_model:  # the same split: input preparation (numpy), then the graph
+            points, keep, params = model.prepare_points(frame[None])
+            mid = time.perf_counter()
+            lm = model.run_points(points, keep)[0]
+        else:
+            depth, params = model.prepare(frame[None])
+            mid = time.perf_counter()
+            lm, sg = model.run_depth(depth)
         params.invert(lm.astype(np.float64))
         end = time.perf_counter()
         total.append(end - start)
@@ -93,7 +98,7 @@ def run_bench(model_path: str | Path | None = None, threads: int = DEFAULT_THREA
     meta = model.metadata
     return {
         "model": str(path), "layout": meta.layout, "landmarks": len(meta.landmark_labels),
-        "resolution": meta.resolution, "quantization": meta.quantization,
+        "resolution": meta.resolution, "input": meta.input_kind, "quantization": meta.quantization,
         "gflop": json.loads(meta.raw.get("noisetail.io", "{}")).get("gflop"),
         "threads": threads, "spinning": spinning,
         "latency_batch1_ms": _stats_ms(total), "ort_batch1_ms": _stats_ms(ort_only),

@@ -200,7 +200,7 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
     recorded = np.isfinite(truth).all(-1)
     labels = layout.marker_labels
     report = {
-        "take": str(getattr(take, "source_path", path)), "mode": "labeled (fitter only)" if labeled else "model",
+        "take": str(getattr(take, "source_path", path)), "mode": "labeled (fitter only)" if labeled else "blind (landmark model + tracking solve)",
         "corrupt": corrupt or "none", "seed": seed, "layout": layout.name, "body": body.name,
         "frames": int(take.num_frames), "frames_solved": int(result.solved.sum()),
         "markers_matched": int(matched.sum()), "labels_stripped_and_shuffled": not labeled,
@@ -214,6 +214,8 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
     report["fps"] = float(take.fps)
     report["per_frame_rmse_mm"] = [None if not np.isfinite(v) else round(float(v), 2)
                                    for v in per_frame_rmse(pred, truth, recorded & solved)]
+    if not labeled:
+        report["network"] = network_report(model, solve_input.points, truth, layout.num_markers, take.fps)
     if not labeled and result.point_labels is not None:
         report["labeling"] = labeling_metrics(result.point_labels, point_truth)
         if result.frame_track is not None:
@@ -223,6 +225,29 @@ def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None =
     report["stage_frames_per_s"] = {k[:-2]: float(take.num_frames / v) for k, v in report["stage_timings_s"].items()
                                     if k.endswith("_s") and v > 0 and k in _STAGE_KEYS}
     return report
+
+
+# Every real take opens with the actor's calibration pose (CMU 01_01: a T-pose over frames 0-53,
+# 0.45 s at 120 Hz); the landmark model alone must already get it right there.
+OPENING_SECONDS = 0.45
+
+
+def network_report(model, clouds: np.ndarray, truth: np.ndarray, num_markers: int, fps: float) -> dict:
+    """The landmark model alone, frame by frame (before any tracking or fitting): its markers
+    against the recorded labels. ``opening``: the calibration pose the take opens with."""
+    est = model.predict(clouds)
+    pred = est.positions[:, :num_markers]
+    recorded = np.isfinite(truth).all(-1)
+    per_frame = per_frame_rmse(pred, truth, recorded)
+    opening = max(1, int(round(OPENING_SECONDS * fps)))
+    head = per_frame[:opening]
+    head = head[np.isfinite(head)]
+    return {"markers": marker_metrics(pred, truth, recorded, [str(i) for i in range(num_markers)]) | {"per_marker": None},
+            "opening_frames": int(opening),
+            "opening_max_frame_rmse_mm": float(head.max()) if head.size else None,
+            "opening_median_frame_rmse_mm": float(np.median(head)) if head.size else None,
+            "frames_over_50mm_pct": float(100 * np.mean(per_frame[np.isfinite(per_frame)] > 50.0))
+            if np.isfinite(per_frame).any() else None}
 
 
 # The stages of a solve whose frames/s the report gives (timings_s keys).
@@ -242,6 +267,11 @@ def format_summary(report: dict) -> str:
     if lab and lab.get("points"):
         lines.append(f"labeling over {lab['points']} points ({lab['ghosts']} ghosts): accuracy {lab['accuracy']:.2%}, "
                      f"F1 {lab['f1']:.2%} (precision {lab['precision']:.2%}, recall {lab['recall']:.2%})")
+    net = report.get("network")
+    if net and net["markers"].get("samples") and net.get("opening_max_frame_rmse_mm") is not None:
+        lines.append(f"landmark model alone (before tracking): marker RMSE {net['markers']['rmse_mm']:.1f} mm, median "
+                     f"{net['markers']['median_mm']:.1f} mm; opening {net['opening_frames']} frames: worst frame "
+                     f"{net['opening_max_frame_rmse_mm']:.1f} mm")
     fe = report.get("frame_errors")
     if fe and fe.get("frames"):
         lines.append(f"frames worse than 50 mm RMSE: {fe['frames_over_50mm_pct']:.1f}%")

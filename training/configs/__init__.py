@@ -33,6 +33,8 @@ class SourceConfig:
     split: str = "train"
     fps: float | None = None  # keep about this many frames per second of each clip
     preset: str = "paper"  # corruption preset of training.synth.config
+    # Share of training frames replaced by calibration poses (T, A and between: training/synth/calibration.py).
+    calibration_share: float = 0.0
     synth: dict = field(default_factory=dict)  # SynthConfig.from_dict overrides (augment, corruption, ...)
     # kind "balanced" (training/balance/source.py BalanceSettings): relevance table, prior, rho weights,
     # anchor exclusion, oversampling share and method
@@ -54,6 +56,11 @@ class LossConfig:
     bmse_init_sigma: float = 0.1  # initial sigma_n, normalized units (learnt)
     bmse_sigma_lr: float = 1e-2  # sigma_n's learning rate (its own optimizer group)
     bmse_landmarks: str = "joints"  # "joints" | "all"
+    # Point models (training/losses.py point_landmark_loss): the markers' assignment cross-entropy
+    # and a wide Welsch term that keeps far-off landmarks pulled in.
+    assign_weight: float = 1.0
+    coarse_welsch_weight: float = 0.5
+    coarse_welsch_nu: float = 0.25
 
 
 @dataclass
@@ -87,6 +94,8 @@ class TrainConfig:
     epochs: int = 30
     max_steps: int | None = None  # stop earlier (resumable): steps in total
     max_time_s: float | None = None  # stop earlier (resumable): wall seconds in total over resumes
+    max_cpu_s: float | None = None  # stop earlier (resumable): process CPU seconds (all threads) over resumes
+    snapshot_cpu_s: list = field(default_factory=list)  # also keep the model as cpu_<min>min.pt at these CPU seconds
     seed: int = 0
     amp: str = "none"  # "none" | "bf16" (autocast on CPU or GPU)
     channels_last: bool = False

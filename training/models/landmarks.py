@@ -19,6 +19,7 @@ from torch import nn
 from noisetail_addon.core.render import NUM_VIEWS, PIXEL_CENTRE, VIEW_AXES
 from training.synth.render_torch import fuse_views
 
+from .points import PointConfig, PointLandmarkNet
 from .unet import ModelSpec, UNet, UNetConfig
 
 
@@ -65,6 +66,8 @@ class LandmarkNet(nn.Module):
     spatial softmax, float32; training only: the exported graph takes the plain softmax), ``uv``
     (B, V, L, 2), ``landmarks`` (B, L, 3) and ``sigma`` (B, L, 3), all normalized."""
 
+    needs_depth = True  # the trainer feeds it ``SynthBatch.depth`` (point models: the cloud)
+
     def __init__(self, spec: ModelSpec):
         super().__init__()
         self.spec = spec
@@ -100,9 +103,12 @@ class ExportWrapper(nn.Module):
         return out["landmarks"], out["sigma"]
 
 
-def build_model(spec: ModelSpec) -> LandmarkNet:
+def build_model(spec: ModelSpec) -> "LandmarkNet | PointLandmarkNet":
+    """The network of a spec's family: the UNet (``UNetConfig``) or point attention (``PointConfig``)."""
     if spec.num_landmarks == 0:
         raise ValueError("a model needs landmark labels")
+    if isinstance(spec.config, PointConfig):
+        return PointLandmarkNet(spec)
     return LandmarkNet(spec)
 
 

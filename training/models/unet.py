@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .points import FAMILY as POINT_FAMILY, POINT_PRESETS, PointConfig, point_macs
+
 NORM_ORDERS = ("relu_bn", "bn_relu")
 # Binomial blur of the anti-aliased pooling (Zhang 2019, filter size 3).
 BLUR_KERNEL = (1.0, 2.0, 1.0)
@@ -49,6 +51,7 @@ class UNetConfig:
     logit_scale: float = 1.0
     antialias: bool = True  # max pool stride 1 + blur stride 2 (False: plain 2x2 max pool)
     in_channels: int = 1
+    needs_depth = True  # (class attribute) the input is the two depth views
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -116,22 +119,32 @@ MODEL_PRESETS: dict[str, UNetConfig] = {
 }
 
 
-def model_config(spec) -> UNetConfig:
-    """A ``UNetConfig`` from a preset name, a dict (optionally with ``"preset"`` plus overrides)
-    or a config."""
-    if isinstance(spec, UNetConfig):
+def model_config(spec) -> "UNetConfig | PointConfig":
+    """A model config (``UNetConfig``, or ``PointConfig`` of the point-attention family) from a
+    preset name (``MODEL_PRESETS``, ``POINT_PRESETS``), a dict (optionally with ``"preset"`` plus
+    overrides; ``"family": "points"`` for a point model) or a config."""
+    if isinstance(spec, (UNetConfig, PointConfig)):
         return spec
     if isinstance(spec, str):
+        if spec in POINT_PRESETS:
+            return POINT_PRESETS[spec]
         if spec not in MODEL_PRESETS:
-            raise ValueError(f"unknown model preset '{spec}' (choose from {', '.join(MODEL_PRESETS)})")
+            raise ValueError(f"unknown model preset '{spec}' (choose from {', '.join([*MODEL_PRESETS, *POINT_PRESETS])})")
         return MODEL_PRESETS[spec]
     spec = dict(spec)
     base = spec.pop("preset", None)
     if base is None:
-        return UNetConfig.from_dict(spec)
+        return config_from_dict(spec)
     merged = model_config(base).to_dict()
     merged.update(spec)
-    return UNetConfig.from_dict(merged)
+    return config_from_dict(merged)
+
+
+def config_from_dict(data: dict) -> "UNetConfig | PointConfig":
+    """A config dict (``to_dict()`` of either family) -> its config; a UNet's dict has no ``family``."""
+    if data.get("family") == POINT_FAMILY:
+        return PointConfig.from_dict(data)
+    return UNetConfig.from_dict(data)
 
 
 class ConvBlock(nn.Module):
@@ -248,7 +261,9 @@ def count_macs(config: UNetConfig, num_landmarks: int, views: int = 2) -> dict:
     return out
 
 
-def gflops(config: UNetConfig, num_landmarks: int, views: int = 2) -> float:
+def gflops(config, num_landmarks: int, views: int = 2) -> float:
+    if isinstance(config, PointConfig):
+        return 2.0 * point_macs(config, num_landmarks) / 1e9
     return 2.0 * count_macs(config, num_landmarks, views)["total"] / 1e9
 
 
@@ -275,5 +290,5 @@ class ModelSpec:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ModelSpec":
-        return cls(UNetConfig.from_dict(data["config"]), list(data["landmark_labels"]), int(data["num_markers"]),
+        return cls(config_from_dict(data["config"]), list(data["landmark_labels"]), int(data["num_markers"]),
                    data.get("layout", ""))

@@ -81,6 +81,9 @@ class SynthConfig:
     layout_randomization: LayoutRandomizationConfig = field(default_factory=LayoutRandomizationConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     heatmap_sigma: float | None = None  # pixels; None: HEATMAP_SIGMA_FRACTION * resolution, >= 1 px
+    # False: no depth views and no target heatmaps (a point model reads the cloud; the batch's
+    # ``depth`` and heatmap profiles are then zero-sized placeholders).
+    render_views: bool = True
 
     @property
     def sigma(self) -> float:
@@ -103,7 +106,7 @@ class SynthConfig:
                    corruption=build(CorruptionConfig, data.get("corruption", {})),
                    layout_randomization=build(LayoutRandomizationConfig, data.get("layout_randomization", {})),
                    render=build(RenderConfig, data.get("render", {})),
-                   heatmap_sigma=data.get("heatmap_sigma"))
+                   heatmap_sigma=data.get("heatmap_sigma"), render_views=bool(data.get("render_views", True)))
 
 
 def _clean() -> CorruptionConfig:

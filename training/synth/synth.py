@@ -230,13 +230,18 @@ class Synthesizer:
             centre, scale = normalization_params(cloud, mask)
             cloud_norm = normalize(cloud, centre, scale)
             targets_norm = normalize(targets_world, centre, scale)
-        with timer("rendering"):
-            depth = self.renderer(cloud_norm)
-        with timer("heatmap_profiles"):
-            targets_uv = view_coordinates(targets_norm)[..., :2]
-            in_view = ((targets_norm >= 0) & (targets_norm <= 1)).all(dim=-1)
-            heatmap_x, heatmap_y = gaussian_profiles(uv_to_pixels(targets_uv, config.render.resolution),
-                                                     config.render.resolution, config.sigma)
+        targets_uv = view_coordinates(targets_norm)[..., :2]
+        in_view = ((targets_norm >= 0) & (targets_norm <= 1)).all(dim=-1)
+        if config.render_views:
+            with timer("rendering"):
+                depth = self.renderer(cloud_norm)
+            with timer("heatmap_profiles"):
+                heatmap_x, heatmap_y = gaussian_profiles(uv_to_pixels(targets_uv, config.render.resolution),
+                                                         config.render.resolution, config.sigma)
+        else:  # a point model: the views are never looked at
+            views, count = targets_uv.shape[1], targets_norm.shape[0]
+            depth = torch.zeros((count, views, 0, 0), device=dev)
+            heatmap_x = heatmap_y = torch.zeros((count, views, targets_norm.shape[1], 0), device=dev)
         batch = len(betas)
         long = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.long, device=dev)  # noqa: E731
         return SynthBatch(

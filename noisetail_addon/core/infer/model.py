@@ -28,6 +28,10 @@ from .. import render
 MODEL_FORMAT = "noisetail-landmarks-1"
 INPUT_NAME = "depth"
 OUTPUT_NAMES = ("landmarks_norm", "sigma_norm")
+# A point-attention model (``training/models/points.py``) reads the normalized cloud itself and
+# also returns each landmark's soft assignment over the points (last column: no point).
+POINT_INPUT_NAMES = ("points", "mask")
+POINT_OUTPUT_NAMES = ("landmarks_norm", "sigma_norm", "assignment")
 ASSET_MODELS = Path(__file__).resolve().parents[2] / "assets" / "models"
 DEFAULT_MODEL_NAME = "landmarks_cmu41.onnx"
 # ``confidence = exp(-1/2 (sigma_rms / CONFIDENCE_SCALE)^2)``: 0.61 at a 30 mm spread (PCK3's
@@ -66,6 +70,7 @@ class ModelMetadata:
     training: dict = field(default_factory=dict)
     version: str = ""
     quantization: str = "none"
+    input_kind: str = "depth"  # "depth" (UNet views) or "points" (the normalized cloud)
     raw: dict = field(default_factory=dict)
 
     @classmethod
@@ -82,7 +87,8 @@ class ModelMetadata:
                    model=json.loads(props.get("noisetail.model", "{}")),
                    training=json.loads(props.get("noisetail.training", "{}")),
                    version=props.get("noisetail.version", ""),
-                   quantization=props.get("noisetail.quantization", "none"), raw=dict(props))
+                   quantization=props.get("noisetail.quantization", "none"),
+                   input_kind=props.get("noisetail.input", "depth"), raw=dict(props))
 
     @property
     def render_config(self) -> render.RenderConfig:
@@ -116,6 +122,9 @@ class LandmarkEstimate:
     confidence: np.ndarray
     labels: list[str]
     num_markers: int
+    # Point models only: (B, L, N + 1) soft assignment of each landmark over the input points in
+    # the caller's order (the last column: no point); None for a UNet.
+    assignment: np.ndarray | None = None
 
     @property
     def markers(self) -> np.ndarray:
@@ -179,9 +188,11 @@ class LandmarkModel:
         self.metadata = ModelMetadata.from_props(self.session.get_modelmeta().custom_metadata_map)
         self.metadata.check_normalization()
         self.threads, self.batch_size = int(threads), int(batch_size)
-        inputs = self.session.get_inputs()
-        if [i.name for i in inputs] != [INPUT_NAME]:
-            raise ModelFormatError(f"unexpected model inputs {[i.name for i in inputs]}")
+        inputs = [i.name for i in self.session.get_inputs()]
+        expected = list(POINT_INPUT_NAMES) if self.is_point_model else [INPUT_NAME]
+        if inputs != expected:
+            raise ModelFormatError(f"{self.path.name}: unexpected model inputs {inputs} for a "
+                                   f"{self.metadata.input_kind} model (expected {expected})")
 
     # ------------------------------------------------------------------------------ properties
     @property
@@ -199,6 +210,10 @@ class LandmarkModel:
     @property
     def render_config(self) -> render.RenderConfig:
         return self.metadata.render_config
+
+    @property
+    def is_point_model(self) -> bool:
+        return self.metadata.input_kind == "points"
 
     # ------------------------------------------------------------------------------ inference
     def prepare(self, clouds, mask=None) -> tuple[np.ndarray, render.NormalizationParams]:
@@ -225,20 +240,56 @@ class LandmarkModel:
             return empty, empty
         return np.concatenate(outs), np.concatenate(sigmas)
 
+    def prepare_points(self, clouds, mask=None) -> tuple[np.ndarray, np.ndarray, render.NormalizationParams]:
+        """Clouds -> a point model's inputs: normalized points (B, N, 3), mask (B, N) (core.render)."""
+        points, _ = pad_clouds(clouds)
+        if mask is not None:
+            mask = np.asarray(mask, dtype=bool).reshape(points.shape[:2])
+        if points.shape[1] == 0:  # no point at all: one masked slot keeps the graph's shapes valid
+            points = np.full((points.shape[0], 1, 3), np.nan)
+            mask = None
+        return render.normalized_cloud(points, mask)
+
+    def run_points(self, points: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Normalized points (B, N, 3) and mask (B, N) -> landmarks, sigmas (B, L, 3) and the
+        assignment (B, L, N + 1), in chunks."""
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        mask = np.ascontiguousarray(mask, dtype=np.float32)
+        if points.ndim != 3 or points.shape[-1] != 3 or mask.shape != points.shape[:2]:
+            raise ValueError(f"points must be (B, N, 3) with a (B, N) mask, got {points.shape} and {mask.shape}")
+        parts = []
+        for start in range(0, len(points), self.batch_size):
+            feed = {POINT_INPUT_NAMES[0]: points[start:start + self.batch_size],
+                    POINT_INPUT_NAMES[1]: mask[start:start + self.batch_size]}
+            parts.append(self.session.run(list(POINT_OUTPUT_NAMES), feed))
+        if not parts:
+            empty = np.zeros((0, len(self.labels), 3), np.float32)
+            return empty, empty, np.zeros((0, len(self.labels), points.shape[1] + 1), np.float32)
+        return tuple(np.concatenate([p[k] for p in parts]) for k in range(3))
+
     def predict(self, clouds, mask=None) -> LandmarkEstimate:
         """Marker clouds (list of (N_i, 3), or (B, N, 3) with NaN for missing points, world metres,
         Y up) -> ``LandmarkEstimate`` of B frames."""
-        depth, params = self.prepare(clouds, mask)
-        lm_norm, sigma_norm = self.run_depth(depth)
+        assignment = None
+        if self.is_point_model:
+            points, keep, params = self.prepare_points(clouds, mask)
+            lm_norm, sigma_norm, assignment = self.run_points(points, keep)
+        else:
+            depth, params = self.prepare(clouds, mask)
+            lm_norm, sigma_norm = self.run_depth(depth)
         positions = params.invert(lm_norm.astype(np.float64))
         sigma = sigma_norm.astype(np.float64) * np.asarray(params.scale, dtype=np.float64)[..., None, None]
-        return LandmarkEstimate(positions, sigma, confidence_from_sigma(sigma), list(self.labels), self.num_markers)
+        return LandmarkEstimate(positions, sigma, confidence_from_sigma(sigma), list(self.labels), self.num_markers,
+                                assignment=assignment)
 
     def predict_frame(self, points) -> LandmarkEstimate:
         """One live frame (N, 3) -> an estimate of one frame (batch 1)."""
         return self.predict(np.asarray(points, dtype=np.float64)[None])
 
     def warmup(self, runs: int = 3) -> None:
-        zeros = np.zeros((1, render.NUM_VIEWS, self.resolution, self.resolution), np.float32)
         for _ in range(runs):
-            self.session.run(list(OUTPUT_NAMES), {INPUT_NAME: zeros})
+            if self.is_point_model:
+                self.run_points(np.full((1, 48, 3), 0.5, np.float32), np.ones((1, 48), np.float32))
+            else:
+                zeros = np.zeros((1, render.NUM_VIEWS, self.resolution, self.resolution), np.float32)
+                self.session.run(list(OUTPUT_NAMES), {INPUT_NAME: zeros})

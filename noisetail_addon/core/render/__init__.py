@@ -4,8 +4,8 @@ coordinates -> normalized 3D -> metres). Single source of truth at run time; the
 ``training/synth/render_torch.py`` repeats the same arithmetic in torch."""
 
 from .normalize import (  # noqa: F401
-    CUBE_CENTRE, FILL, MEDIAN, MIN_SCALE, OUTLIER_GATE, ROBUST_QUANTILE, NormalizationParams, masked_quantile,
-    normalization_params, visible_mask,
+    CUBE_CENTRE, FILL, MEDIAN, MIN_SCALE, OUTLIER_GATE, POINT_INPUT_MARGIN, ROBUST_QUANTILE, NormalizationParams,
+    masked_quantile, normalization_params, normalized_cloud, visible_mask,
 )
 from .views import (  # noqa: F401
     DEFAULT_RESOLUTION, EMPTY_DEPTH, MIN_SPLAT_RADIUS, NUM_VIEWS, PAPER_RESOLUTION, PIXEL_CENTRE,

@@ -117,3 +117,26 @@ def normalization_params(points: np.ndarray, mask: np.ndarray | None = None) -> 
     centre = 0.5 * (low + high)
     scale = np.maximum((high - low).max(axis=-1) / FILL, MIN_SCALE)
     return NormalizationParams(centre, scale)
+
+
+# The point-attention models read the normalized cloud itself. A point this far outside the cube
+# (normalized units) is dropped as the depth views drop what falls outside the image: with the
+# robust box it can only be junk far from the body, and its huge coordinates would dominate the
+# token features.
+POINT_INPUT_MARGIN = 0.25
+
+
+def normalized_cloud(points: np.ndarray, mask: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, NormalizationParams]:
+    """The run-time input of a point model: a raw cloud (..., N, 3) (NaN or ``mask`` False =
+    missing) -> normalized points (..., N, 3) float32 with 0 where not kept, the kept mask
+    (..., N) float32 (1 = a real point inside the cube's margin), and the normalization."""
+    points = np.asarray(points, dtype=np.float64)
+    params = normalization_params(points, mask)
+    valid = visible_mask(points, mask)
+    with np.errstate(invalid="ignore"):
+        norm = params.apply(np.where(valid[..., None], points, 0.0))
+        inside = np.all((norm >= -POINT_INPUT_MARGIN) & (norm <= 1.0 + POINT_INPUT_MARGIN), axis=-1)
+    keep = valid & inside
+    norm = np.where(keep[..., None], norm, 0.0)
+    return norm.astype(np.float32), keep.astype(np.float32), params
