@@ -31,7 +31,7 @@ def point_cfg(**overrides):
 
 def tiny_net(layout, seed=0):
     torch.manual_seed(seed)
-    return build_model(ModelSpec(model_config("points_tiny"), layout.landmark_labels, layout.num_markers, "t"))
+    return build_model(ModelSpec(model_config("points_tiny"), layout.landmark_labels, layout.num_markers, layout.name))
 
 
 def test_padding_and_point_order_do_not_change_the_landmarks(layout):
@@ -184,3 +184,4 @@ def test_labeling_metric_counts_right_wrong_and_ghost_labels():
     one_hot = np.zeros((3, 5, 9))
     one_hot[:, np.arange(5), np.arange(5)] = 1.0
     assert labeling_metrics(markers, cloud, truth, assignment=one_hot)["assignment_accuracy"] == 1.0
+
