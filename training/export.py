@@ -329,6 +329,17 @@ def architecture_description(cfg) -> dict:
     }
 
 
+def corpus_minutes(corpus) -> str:
+    """"34.2 min CMU + 10.6 min bvh-extra/accad_female1 + ..." from a prepared corpus' report."""
+    try:
+        sources = json.loads((Path(corpus) / "report.json").read_text()).get("sources", {})
+    except (OSError, TypeError, ValueError):
+        return ""
+    parts = [f"{v['usable_minutes']:.1f} min {k}" for k, v in sources.items() if v.get("usable_minutes")]
+    total = sum(v.get("usable_minutes", 0.0) for v in sources.values())
+    return f" ({total:.1f} usable minutes: " + " + ".join(parts) + ")" if parts else ""
+
+
 def corpus_credits(corpus) -> str:
     """Credits of the motion beyond CMU's that a prepared corpus holds (its ``report.json`` sources)."""
     if not corpus:
@@ -366,7 +377,9 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
         "num_markers": spec.num_markers, "num_joints": spec.num_landmarks - spec.num_markers, "opset": opset,
         "version": __version__, **architecture_description(cfg),
         "gflop": f"{gflops(cfg, spec.num_landmarks):.3f}", "quantization": quantization,
-        "config": summary.get("config"), "corpus": summary.get("corpus") or "random poses (no corpus)",
+        "config": summary.get("config"),
+        "corpus": (f"`{summary['corpus']}`" + corpus_minutes(summary["corpus"])) if summary.get("corpus")
+        else "random poses (no corpus)",
         "preset": summary.get("preset"), "samples_seen": summary.get("samples_seen"),
         "epochs": f"{summary.get('epochs', 0):.2f}", "epoch_samples": summary.get("epoch_samples", "?"),
         "wall_time": f"{wall / 3600:.2f} h ({wall:.0f} s)" if isinstance(wall, (int, float)) else "?",
