@@ -7,6 +7,9 @@
 Per frame: normalization from the input cloud alone and the two orthographic depth views, both
 by ``core.render`` (the very code the training data mirror in torch), then the ONNX graph (UNet,
 spatial softmax, centre of mass, fusion: ``training/export.py``), then the inverse normalization.
+A point-attention model (metadata ``noisetail.input`` = "points") reads the normalized cloud itself
+(``core.render.normalized_cloud``) and also returns each landmark's soft assignment over the
+points (``LandmarkEstimate.assignment``); everything else is the same.
 Offline takes run in batches (``batch_size``), live frames at batch 1 (``predict_frame``).
 
 The ONNX file carries the input contract in its metadata (layout, labels, resolution, splat
