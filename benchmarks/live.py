@@ -1,6 +1,7 @@
 """End-to-end live benchmark: a take replayed over loopback into the live solver.
 
-    python benchmarks/live.py [--take TAKE.c3d] [--rate 120] [--duration 20] [--format noisetail] [--json OUT]
+    python benchmarks/live.py [--take TAKE.c3d] [--rate 120] [--duration 20] [--format noisetail] [--model M.onnx]
+                              [--json OUT]
 
 The replay runs in its own process (``python -m noisetail_addon stream replay --loop --shuffle``,
 as a capture system would be another program) and stamps each frame with its send time; the
@@ -66,6 +67,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-iterations", type=int, default=2)
     ap.add_argument("--full-acquire", action="store_true",
                     help="the offline seed budget for (re-)acquisition instead of the live one")
+    ap.add_argument("--model", default=None, help="landmark model .onnx (default: the shipped one)")
     ap.add_argument("--json", default=None, help="write the report here")
     args = ap.parse_args(argv)
 
@@ -75,7 +77,8 @@ def main(argv=None) -> int:
 
     load_before, stat_before = os.getloadavg(), _cpu_times()
     t0 = time.perf_counter()
-    tracker = live_tracker(open_landmark_model())
+    model = open_landmark_model(args.model)
+    tracker = live_tracker(model)
     if not args.full_acquire:
         live_track_options(tracker)
     build_s = time.perf_counter() - t0
@@ -136,7 +139,8 @@ def main(argv=None) -> int:
     sent = window["received"] + window["lost"] + window["superseded"]
     dropped = window["lost"] + window["queue_dropped"] + window["skipped"] + window["superseded"]  # never solved
     report = {
-        "take": Path(args.take).name, "format": args.format, "rate_target_hz": args.rate,
+        "take": Path(args.take).name, "model": Path(model.path).name, "format": args.format,
+        "rate_target_hz": args.rate,
         "seconds": round(wall, 2), "warmup_s": args.warmup, "tracker_build_s": round(build_s, 2),
         "smoothing": args.smooth, "blas_threads": args.blas_threads, "full_acquire": args.full_acquire,
         "latency_ms": summary["latency_ms"], "solve_ms": summary["solve_ms"],
