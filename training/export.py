@@ -248,6 +248,8 @@ def training_summary(ckpt: dict) -> dict:
     record = dict(ckpt.get("summary", {}))
     record.setdefault("config", ckpt.get("config", {}).get("name"))
     record.setdefault("samples_seen", int(ckpt.get("samples_seen", 0)))
+    source = ckpt.get("config", {}).get("source", {})
+    record.setdefault("calibration_share", source.get("calibration_share", 0.0))
     return record
 
 
@@ -385,6 +387,8 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
         "wall_time": f"{wall / 3600:.2f} h ({wall:.0f} s)" if isinstance(wall, (int, float)) else "?",
         "cpu_time": f"{cpu / 60:.0f} CPU-minutes (process CPU time, all threads)" if isinstance(cpu, (int, float)) else "?",
         "extra_credits": corpus_credits(summary.get("corpus")),
+        "calibration": (f"; calibration poses (T, A and between) as {100 * summary['calibration_share']:.0f} % of frames"
+                        if summary.get("calibration_share") else ""),
         "machine": summary.get("machine"), "val_set": summary.get("val_set"), "best_step": best.get("step"),
         "metrics_table": _metrics_table(evaluations or []), "speed": speed,
     }

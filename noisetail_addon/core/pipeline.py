@@ -492,6 +492,23 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
         fitter = _make_fitter(body, layout, opts)
         calibration = _Calibration(betas, summary)
         final = done_passes >= passes
+    if passes == 0 and not (cancel is not None and cancel.is_set()):
+        # Without calibration, a marker worn far from its layout site (beyond every gate) would
+        # stay unlabeled for the whole take: look for it among the leftover points once, and
+        # label the take again if one is found (the placement is the only thing that changes).
+        from .track.discover import discover_markers
+
+        confident = np.flatnonzero(tracked.holds)
+        found_layout, found = discover_markers(body, layout, tracked.betas, tracked.rot[confident],
+                                               tracked.trans[confident], points[confident],
+                                               tracked.point_of_marker[confident])
+        if found:
+            layout, fitter = found_layout, _make_fitter(body, found_layout, opts)
+            t0 = time.perf_counter()
+            tracked = track_take(points, usable, take.fps, Tracker(fitter, track_options), network,
+                                 betas=betas, progress=progress, cancel=cancel)
+            timings["track_total_s"] = timings.get("track_total_s", 0.0) + time.perf_counter() - t0
+            tracked.discovered = list(found)  # for the report (tracking_report)
     return tracked, layout, fitter, calibration
 
 
@@ -607,7 +624,8 @@ def tracking_report(tracked, layout: Layout) -> dict:
     return {"frames_by_track": {str(s): int(c) for s, c in zip(states, counts)},
             "frames_holding": int(tracked.holds.sum()), "typical_assigned_markers": int(tracked.typical_count),
             "layout_markers": int(layout.num_markers), "network_frames": int(tracked.network_frames),
-            "assigned_markers_median": float(np.median(tracked.count[used])) if used.any() else None}
+            "assigned_markers_median": float(np.median(tracked.count[used])) if used.any() else None,
+            "discovered": list(getattr(tracked, "discovered", []))}
 
 
 def _model_name(model) -> str | None:
