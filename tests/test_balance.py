@@ -212,6 +212,22 @@ def test_source_excludes_anchors_and_carries_weights(tiny_corpus, relevance_path
     assert (plain.frames(40).weights == 1).all()
 
 
+def test_source_mixes_calibration_poses_under_relevance_weights(tiny_corpus, relevance_paths, prior_path, body):
+    """source.calibration_share with the balanced source: the relevance draw is made from the corpus,
+    then a share of the drawn frames become calibration poses, weighted as the pool's mean rho."""
+    cfg = balanced_cfg(tiny_corpus, relevance_paths, prior_path, oversample_share=0.0)
+    cfg.source.calibration_share = 0.5
+    source = make_source(cfg, body)
+    assert source.calibration is not None
+    frames = source.frames(400)
+    replaced = frames.frame == -1
+    assert 0.4 < replaced.mean() < 0.6
+    assert (np.abs(frames.poses[replaced][:, 0, [0, 2]]) == 0).all()  # upright calibration roots
+    table = RelevanceTable.load(relevance_paths[0])
+    assert frames.weights[~replaced] == pytest.approx(table.rho[frames.frame[~replaced]])
+    assert frames.weights[replaced] == pytest.approx(np.full(int(replaced.sum()), source.pool_mean_rho))
+
+
 def test_source_resume_is_exact(tiny_corpus, relevance_paths, prior_path, body):
     cfg = balanced_cfg(tiny_corpus, relevance_paths, prior_path, method="lerp")
     straight = make_source(cfg, body)

@@ -50,6 +50,7 @@ from training.balance.anchors import (
 from training.balance.relevance import RelevanceTable, reconstruction_error, relevance_from_error
 from training.synth.motion import MotionFrames, MotionSource
 from training.synth.synth import StageTimer
+from training.synth.calibration import CalibrationPoseMix
 from training.train import SynthSource, make_synth_source, register_source
 
 SOURCE_KIND = "balanced"
@@ -97,6 +98,11 @@ class BalancedSource(SynthSource):
     def __init__(self, synth, settings: BalanceSettings, table: RelevanceTable, prior=None, body=None):
         super().__init__(synth)
         motion = synth.motion
+        # Calibration poses (source.calibration_share) are mixed into the drawn frames here, after
+        # the relevance-weighted draw from the corpus underneath them.
+        self.calibration = motion if isinstance(motion, CalibrationPoseMix) else None
+        if self.calibration is not None:
+            motion = self.calibration.base
         if not isinstance(motion, MotionSource):
             raise TypeError("the balanced source needs a corpus (source.corpus): relevance is per corpus frame")
         self.settings, self.table, self.prior, self.body = settings, table, prior, body if body is not None else synth.body
@@ -136,6 +142,11 @@ class BalancedSource(SynthSource):
         picked = self.pool[rng.integers(0, len(self.pool), batch_size - extra)]
         real = self.motion.frames(picked)
         real.weights = self.frame_rho[picked] if self.settings.weights else np.ones(len(picked), np.float32)
+        if self.calibration is not None:
+            real, replaced = self.calibration.apply(real, rng)
+            real.weights = np.array(real.weights, copy=True)
+            # A calibration pose is common motion, not the corpus frame it replaced: the pool's mean rho.
+            real.weights[replaced] = self.pool_mean_rho if self.settings.weights else 1.0
         if not extra:
             return real
         new = self.oversampled(extra)

@@ -42,7 +42,12 @@ class CalibrationPoseMix:
         return getattr(self.base, name)
 
     def sample(self, count: int, rng: np.random.Generator) -> MotionFrames:
-        frames = self.base.sample(count, rng)
+        return self.apply(self.base.sample(count, rng), rng)[0]
+
+    def apply(self, frames: MotionFrames, rng: np.random.Generator) -> tuple[MotionFrames, np.ndarray]:
+        """Replace each of ``frames`` with probability ``share`` by a calibration pose; returns the
+        frames and the indices replaced (a source that weights frames re-weights those)."""
+        count = len(frames.poses)
         chosen = np.flatnonzero(rng.random(count) < self.share)
         if len(chosen):
             poses, trans = calibration_poses(len(chosen), rng)
@@ -52,7 +57,7 @@ class CalibrationPoseMix:
             frames.trans[chosen, 1] = trans[:, 1]  # standing height; floor position kept
             frames.frame = np.array(frames.frame, copy=True)
             frames.frame[chosen] = -1  # generated, not a corpus frame
-        return frames
+        return frames, chosen
 
 
 def calibration_poses(count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
