@@ -331,32 +331,34 @@ def architecture_description(cfg) -> dict:
     }
 
 
+def corpus_sources(corpus) -> dict:
+    """The per-source table ({source: {files, passed, usable_minutes, ...}}) of a prepared corpus'
+    ``report.json``; empty when there is no corpus or no readable report."""
+    if not corpus:
+        return {}
+    try:
+        return json.loads((Path(corpus) / "report.json").read_text()).get("sources", {})
+    except (OSError, TypeError, ValueError):
+        return {}
+
+
 def corpus_minutes(corpus) -> str:
     """"34.2 min CMU + 10.6 min bvh-extra/accad_female1 + ..." from a prepared corpus' report."""
-    try:
-        sources = json.loads((Path(corpus) / "report.json").read_text()).get("sources", {})
-    except (OSError, TypeError, ValueError):
-        return ""
+    sources = corpus_sources(corpus)
     parts = [f"{v['usable_minutes']:.1f} min {k}" for k, v in sources.items() if v.get("usable_minutes")]
     total = sum(v.get("usable_minutes", 0.0) for v in sources.values())
     return f" ({total:.1f} usable minutes: " + " + ".join(parts) + ")" if parts else ""
 
 
+# Credit lines of the motion beyond CMU's, by a word in the corpus' source names.
+SOURCE_CREDITS = (("accad", "Motion from the Open Motion Project by ACCAD/The Ohio State University (CC BY 3.0)."),
+                  ("animated_drawings", "Motion from Meta's AnimatedDrawings (MIT licence)."))
+
+
 def corpus_credits(corpus) -> str:
-    """Credits of the motion beyond CMU's that a prepared corpus holds (its ``report.json`` sources)."""
-    if not corpus:
-        return ""
-    report = Path(corpus) / "report.json"
-    try:
-        text = report.read_text()
-    except OSError:
-        return ""
-    lines = []
-    if "accad" in text.lower():
-        lines.append("Motion from the Open Motion Project by ACCAD/The Ohio State University (CC BY 3.0).")
-    if "animated_drawings" in text.lower():
-        lines.append("Motion from Meta's AnimatedDrawings (MIT licence).")
-    return "".join("\n\n" + line for line in lines)
+    """Credits of the motion beyond CMU's that a prepared corpus holds (its report's sources)."""
+    names = " ".join(corpus_sources(corpus)).lower()
+    return "".join("\n\n" + line for word, line in SOURCE_CREDITS if word in names)
 
 
 def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, evaluations: list[dict] | None = None,

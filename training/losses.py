@@ -71,18 +71,24 @@ def landmark_loss(out: dict, batch, loss_cfg, bmse=None) -> tuple[torch.Tensor, 
     js = js.mean(dim=1)  # (B, L): the two views' heatmaps of a landmark
     wl = welsch(out["landmarks"], batch.targets_norm, loss_cfg.welsch_nu)  # (B, L)
     per_sample = (loss_cfg.js_weight * js + loss_cfg.welsch_weight * wl).sum(dim=-1)
+    return _weighted_batch_loss(per_sample, out, batch, loss_cfg, bmse, {"js": js, "welsch": wl})
+
+
+def _weighted_batch_loss(per_sample, out: dict, batch, loss_cfg, bmse, terms: dict) -> tuple[torch.Tensor, dict]:
+    """Both families' batch loss from per-sample sums: ``rho``-weighted mean, plus Balanced MSE
+    when ``bmse`` is given; parts: each term of ``terms`` (B, L) summed over landmarks, the
+    normalized RMSE, BMSE's value and sigma."""
     rho = batch.weights.to(per_sample.dtype)
     loss = (rho * per_sample).mean()
     with torch.no_grad():
         err = (out["landmarks"].float() - batch.targets_norm.float()).norm(dim=-1)
-        parts = {"js": float(js.sum(-1).mean()), "welsch": float(wl.sum(-1).mean()),
-                 "rmse_norm": float(err.pow(2).mean(-1).sqrt().mean())}
+        parts = {name: float(term.sum(-1).mean()) for name, term in terms.items()}
+        parts["rmse_norm"] = float(err.pow(2).mean(-1).sqrt().mean())
     if bmse is not None:
         balanced = bmse(out["landmarks"], batch.targets_norm, batch.num_markers)
         loss = loss + loss_cfg.bmse_weight * balanced
         parts.update(bmse=float(balanced.detach()), bmse_sigma=float(bmse.noise_sigma.detach()))
     return loss, parts
-
 
 
 def point_landmark_loss(out: dict, batch, loss_cfg, bmse=None) -> tuple[torch.Tensor, dict]:
@@ -96,13 +102,13 @@ def point_landmark_loss(out: dict, batch, loss_cfg, bmse=None) -> tuple[torch.Te
     marker is occluded (so it learns not to grab a ghost); joints are supervised by position only.
     The coarse Welsch term (a wide nu) keeps a gradient on landmarks that are still far off, which
     the narrow one (nu = 0.05, ~10 cm) all but loses; the UNet gets that early pull from JS."""
-    from training.models.points import marker_assignment_targets, points_from_batch
+    from training.models.points import marker_assignment_targets
 
     logits = out["assign_logits"].float()  # (B, L, N + 1)
     num_points = logits.shape[-1] - 1
     markers = batch.num_markers
     target = marker_assignment_targets(batch, num_points)  # (B, M)
-    _, keep = points_from_batch(batch)
+    keep = out["mask"]  # (B, N) the points the model read (models.points.points_from_batch)
     kept = torch.gather(torch.cat([keep, torch.ones_like(keep[:, :1])], dim=1), 1, target) > 0
     target = torch.where(kept, target, torch.full_like(target, num_points))  # a dropped point: no point
     log_p = torch.log_softmax(logits[:, :markers], dim=-1)
@@ -111,15 +117,8 @@ def point_landmark_loss(out: dict, batch, loss_cfg, bmse=None) -> tuple[torch.Te
     coarse = welsch(out["landmarks"], batch.targets_norm, loss_cfg.coarse_welsch_nu)
     per_sample = (loss_cfg.assign_weight * ce.sum(-1) + loss_cfg.welsch_weight * wl.sum(-1)
                   + loss_cfg.coarse_welsch_weight * coarse.sum(-1))
-    rho = batch.weights.to(per_sample.dtype)
-    loss = (rho * per_sample).mean()
+    # The assignment cross-entropy goes in the "js" column: the logs and curves keep one layout.
+    loss, parts = _weighted_batch_loss(per_sample, out, batch, loss_cfg, bmse, {"js": ce, "welsch": wl})
     with torch.no_grad():
-        err = (out["landmarks"].float() - batch.targets_norm.float()).norm(dim=-1)
-        hit = (log_p.argmax(-1) == target).float().mean()
-        parts = {"js": float(ce.sum(-1).mean()), "welsch": float(wl.sum(-1).mean()),
-                 "rmse_norm": float(err.pow(2).mean(-1).sqrt().mean()), "assign_acc": float(hit)}
-    if bmse is not None:
-        balanced = bmse(out["landmarks"], batch.targets_norm, batch.num_markers)
-        loss = loss + loss_cfg.bmse_weight * balanced
-        parts.update(bmse=float(balanced.detach()), bmse_sigma=float(bmse.noise_sigma.detach()))
+        parts["assign_acc"] = float((log_p.argmax(-1) == target).float().mean())
     return loss, parts

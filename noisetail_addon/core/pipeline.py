@@ -508,7 +508,7 @@ def _tracking_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fi
             tracked = track_take(points, usable, take.fps, Tracker(fitter, track_options), network,
                                  betas=betas, progress=progress, cancel=cancel)
             timings["track_total_s"] = timings.get("track_total_s", 0.0) + time.perf_counter() - t0
-            tracked.discovered = list(found)  # for the report (tracking_report)
+            tracked.discovered = list(found)
     return tracked, layout, fitter, calibration
 
 
@@ -625,7 +625,7 @@ def tracking_report(tracked, layout: Layout) -> dict:
             "frames_holding": int(tracked.holds.sum()), "typical_assigned_markers": int(tracked.typical_count),
             "layout_markers": int(layout.num_markers), "network_frames": int(tracked.network_frames),
             "assigned_markers_median": float(np.median(tracked.count[used])) if used.any() else None,
-            "discovered": list(getattr(tracked, "discovered", []))}
+            "discovered": list(tracked.discovered)}
 
 
 def _model_name(model) -> str | None:

@@ -166,7 +166,7 @@ def fourier_features(points: torch.Tensor, octaves: int) -> torch.Tensor:
 class PointLandmarkNet(nn.Module):
     """points (B, N, 3), mask (B, N) -> dict: ``landmarks`` (B, L, 3), ``sigma`` (B, L, 3) (both
     normalised), ``assign_logits`` (B, L, N + 1) (the last column: no point), ``assignment`` (its
-    softmax, float32)."""
+    softmax, float32), ``mask`` (B, N) float: the points it read."""
 
     needs_depth = False
 
@@ -218,7 +218,8 @@ class PointLandmarkNet(nn.Module):
         # Spread about the mean: sum_n w_n (p_n - m)^2 + w_none (r - m)^2 + w_none s^2, per axis.
         second = torch.matmul(w_points, points * points) + w_none * (fallback * fallback + none_var)
         var = (second - mean * mean).clamp(min=0.0) + cfg.sigma_floor ** 2
-        return {"landmarks": mean + offset, "sigma": var.sqrt(), "assign_logits": logits, "assignment": weights}
+        return {"landmarks": mean + offset, "sigma": var.sqrt(), "assign_logits": logits, "assignment": weights,
+                "mask": valid}
 
 
 class PointExportWrapper(nn.Module):

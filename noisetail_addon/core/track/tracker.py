@@ -27,7 +27,7 @@ assigned markers' median fit residual is below ``hold_residual``.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -112,6 +112,7 @@ class TrackResult:
     typical_count: int
     network_frames: int  # frames the network was run on
     timings: dict
+    discovered: list = field(default_factory=list)  # markers found away from their sites (pipeline)
 
     @property
     def count(self) -> np.ndarray:
