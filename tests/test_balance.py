@@ -357,21 +357,74 @@ def test_ablation_smoke(tiny_corpus, bench_dir, relevance_paths, prior_path, tmp
     report = json.loads(report_path.read_text())
     assert set(report["variants"]) == {"base", "ours"} and len(report["table"]) == 2
     for variant in ("base", "ours"):
-        result = report["variants"][variant]
+        (result,) = report["variants"][variant]  # one run each: no --seeds
         assert result["summary"]["steps"] == 2 and (out / variant / RESULT).exists()
         for bench in ("common", "tail"):
             assert np.isfinite(result[bench]["joints"]["rmse_mm"]) and result[bench]["frames"] == 8
-    ours = report["variants"]["ours"]["config"]["source"]["balance"]
+    ours = report["variants"]["ours"][0]["config"]["source"]["balance"]
     assert ours["weights"] and ours["oversample_share"] == 0.25
-    assert not report["variants"]["base"]["config"]["source"]["balance"]["weights"]
-    assert report["variants"]["ours"]["source"]["excluded_anchor_frames"] > 0
+    assert not report["variants"]["base"][0]["config"]["source"]["balance"]["weights"]
+    assert report["variants"]["ours"][0]["source"]["excluded_anchor_frames"] > 0
     assert "| ours |" in (out / TABLE_MD).read_text() and (out / CHART).stat().st_size > 1000
-    assert report["variants"]["ours"]["init"] == str(init / LAST)
+    assert report["variants"]["ours"][0]["init"] == str(init / LAST)
+    assert all(c["verdict"].startswith("one seed") for c in report["claim"])
     # a rerun skips what is done
     capsys.readouterr()
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "base: done earlier" in printed and "ours: done earlier" in printed
+
+
+def test_ablation_seeds_give_mean_and_spread(tiny_corpus, bench_dir, relevance_paths, prior_path, tmp_path, capsys):
+    from training.ablate import CURVES, RESULT, TABLE_MD, main
+    from training.balance.tail_bench import build_tail_bench
+
+    tail = tmp_path / "tail"
+    build_tail_bench(tiny_corpus, relevance_paths[1], tail, "paper", frames=8, split="val", layout="cmu41_anatomical")
+    out, report_path = tmp_path / "ablation", tmp_path / "ablation.json"
+    common = ["--bench-common", str(bench_dir), "--bench-tail", str(tail), "--json", str(report_path),
+              "--corpus", str(tiny_corpus), "--prior", str(prior_path), "--relevance", str(relevance_paths[0]),
+              "--budget-steps", "2", "--out", str(out), "--config", "smoke", "--eval-frames", "8", "--threads", "1",
+              "--no-progress", "--set", f"source.balance.anchor_k={TEST_ANCHOR_K}", "--set", "plots=false"]
+    # one process per seed (as on a machine with a core per run), then one call collects both
+    assert main(common + ["--variants", "base", "--seeds", "3"]) == 0
+    capsys.readouterr()
+    assert main(common + ["--variants", "base,ours", "--seeds", "3,4"]) == 0
+    printed = capsys.readouterr().out
+    assert "base (seed 3): done earlier" in printed and "ours (seed 4): training" in printed
+    report = json.loads(report_path.read_text())
+    assert report["seeds"] == [3, 4]
+    for variant in ("base", "ours"):
+        runs = report["variants"][variant]
+        assert [r["seed"] for r in runs] == [3, 4]
+        for seed in (3, 4):
+            assert (out / f"seed{seed}" / variant / RESULT).exists()
+        row = next(r for r in report["table"] if r["variant"] == variant)
+        values = [r["tail"]["joints"]["rmse_mm"] for r in runs]
+        assert values[0] != values[1]  # the seeds train differently
+        assert row["tail_joints_rmse_mm"] == pytest.approx(sum(values) / 2)
+        assert row["tail_joints_rmse_mm_spread"] == pytest.approx(abs(values[0] - values[1]) / 2)
+    claims = {(c["bench"], c["metric"]): c for c in report["claim"]}
+    assert set(claims) == {(b, m) for b in ("common", "tail") for m in ("joints rmse_mm", "joints pck3")}
+    rows = {r["variant"]: r for r in report["table"]}
+    tail_rmse = claims["tail", "joints rmse_mm"]
+    assert tail_rmse["ours_minus_base"] == pytest.approx(rows["ours"]["tail_joints_rmse_mm"] - rows["base"]["tail_joints_rmse_mm"])
+    assert "±" in (out / TABLE_MD).read_text() and "ours − base" in (out / TABLE_MD).read_text()
+    assert (out / CURVES).stat().st_size > 1000
+    with pytest.raises(SystemExit):
+        main(common + ["--variants", "base", "--seeds", "1,1"])
+
+
+def test_late_change_of_a_curve():
+    from training.ablate import late_change, mean_and_spread
+
+    samples = [float(s) for s in range(1, 101)]
+    flat = [40.0] * 100
+    assert late_change(samples, flat) == pytest.approx(0.0)
+    falling = [140.0 - s for s in samples]  # falls 20 mm over the last fifth, ends at 40 mm
+    assert late_change(samples, falling) == pytest.approx(-20.0 / 40.0, rel=0.02)
+    assert late_change(samples[:2], falling[:2]) is None and late_change([], []) is None
+    assert mean_and_spread([1.0, 3.0]) == (2.0, 1.0) and mean_and_spread([5.0]) == (5.0, 0.0)
 
 
 def test_warm_start_loads_the_weights(tmp_path):
