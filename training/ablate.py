@@ -401,6 +401,7 @@ def main(argv=None) -> int:
                 print(f"== {tag}: training run '{run_dir}'", flush=True)
                 done[run, seed] = train_and_evaluate(run, args, extra, seed)
             r = dict(done[run, seed])
+            r.setdefault("seed", r["config"].get("seed"))  # results written before --seeds carry it in the config
             samples, values = validation_curve(run_dir)
             r["late_change"] = late_change(samples, values)
             curves[tag] = (samples, values)
