@@ -144,3 +144,20 @@ def test_bench_cli_and_model_card(exported, tmp_path, capsys):
                             bench=report)
     text = card.read_text()
     assert "mocap.cs.cmu.edu" in text and "NSF EIA-0196217" in text and "$" not in text.split("## Limitations")[0]
+
+
+def test_card_counts_a_warm_start_and_names_the_exported_checkpoint():
+    from training.export import balance_text, selection_text, training_summary, warm_start_row
+
+    before = {"summary": {"config": "cpu_points", "samples_seen": 1000, "cpu_time_s": 600.0}, "config": {"source": {}}}
+    ckpt = {"summary": {"config": "ablation_ours", "samples_seen": 500, "cpu_time_s": 300.0, "val_set": "bench:v",
+                        "best": {"step": 7}},
+            "step": 9, "config": {"source": {"kind": "balanced",
+                                             "balance": {"weights": True, "oversample_share": 0.25, "method": "slerp"}}}}
+    summary = training_summary(ckpt, before, "prev/best.pt")
+    row = warm_start_row(summary)
+    assert "prev/best.pt" in row and "1000 samples" in row and "in all: 15 CPU-minutes, 1500 samples" in row
+    assert "the last checkpoint (step 9" in selection_text(summary) and "at step 7" in selection_text(summary)
+    assert "slerp oversampling" in balance_text(summary["balance"]) and "relevance weights" in balance_text(summary["balance"])
+    plain = training_summary({"summary": {"best": {"step": 9}}, "step": 9, "config": {"source": {}}})
+    assert warm_start_row(plain) == "" and selection_text(plain).endswith("at step 9") and "balance" not in plain

@@ -243,14 +243,74 @@ def load_checkpoint_model(path: str | Path, use_best: bool = True) -> tuple[Land
     return net.eval(), ckpt
 
 
-def training_summary(ckpt: dict) -> dict:
-    """The "noisetail.training" metadata from a checkpoint's record."""
+def training_summary(ckpt: dict, warm_started_from: dict | None = None, warm_start_path: str | None = None) -> dict:
+    """The "noisetail.training" metadata from a checkpoint's record. ``warm_started_from``: the
+    checkpoint whose weights this run started from (``training.ablate --init``), so that the card
+    counts what the weights saw before as well."""
     record = dict(ckpt.get("summary", {}))
     record.setdefault("config", ckpt.get("config", {}).get("name"))
     record.setdefault("samples_seen", int(ckpt.get("samples_seen", 0)))
+    record.setdefault("exported_step", ckpt.get("step"))
     source = ckpt.get("config", {}).get("source", {})
     record.setdefault("calibration_share", source.get("calibration_share", 0.0))
+    record.setdefault("source_kind", source.get("kind", "synth"))
+    if record["source_kind"] == "balanced":
+        record.setdefault("balance", {k: source.get("balance", {}).get(k) for k in ("weights", "oversample_share", "method")})
+    if warm_started_from is not None:
+        before = training_summary(warm_started_from)
+        record["warm_start"] = {"checkpoint": warm_start_path, "config": before.get("config"),
+                                "samples_seen": before.get("samples_seen"), "cpu_time_s": before.get("cpu_time_s"),
+                                "wall_time_s": before.get("wall_time_s"), "corpus": before.get("corpus")}
     return record
+
+
+def selection_text(summary: dict) -> str:
+    """Which checkpoint was exported: the best validation one, or the budget's end."""
+    best = summary.get("best", {}) or {}
+    rule = f"best validation rmse3 = (1 - PCK3) x RMSE on `{summary.get('val_set')}`"
+    if summary.get("exported_step") is None or best.get("step") == summary.get("exported_step"):
+        return f"{rule}, at step {best.get('step')}"
+    return (f"the last checkpoint (step {summary['exported_step']}, the budget's end; the {rule} "
+            f"was at step {best.get('step')})")
+
+
+def config_text(name: str | None) -> str:
+    """The card's training config: a file of ``training/configs``, or a run composed elsewhere
+    (``training.ablate`` names its runs ``ablation_<variant>``: the base config + a balanced_ file)."""
+    from training.configs import CONFIG_DIR
+
+    if name and (CONFIG_DIR / f"{name}.json").exists():
+        return f"`{name}` (`training/configs`)"
+    if name and name.startswith("ablation_"):
+        variant = name[len("ablation_"):].split("_seed")[0]
+        return f"`{name}` (`training.ablate`: the base config + `training/configs/balanced_{variant}.json`)"
+    return f"`{name}`"
+
+
+def balance_text(balance: dict | None) -> str:
+    """The synthesis row's note on relevance balancing (``training/balance``), if the run used it."""
+    if not balance:
+        return ""
+    parts = []
+    if balance.get("weights"):
+        parts.append("relevance weights ρ (RVPoser reconstruction error) on the loss")
+    if balance.get("oversample_share"):
+        parts.append(f"{balance.get('method')} oversampling of tail poses as "
+                     f"{100 * balance['oversample_share']:.0f} % of every batch")
+    return ("; balanced regression: " + ", ".join(parts)) if parts else "; balanced source without weights or oversampling"
+
+
+def warm_start_row(summary: dict) -> str:
+    warm = summary.get("warm_start")
+    if not warm:
+        return ""
+    cpu, samples = warm.get("cpu_time_s"), warm.get("samples_seen") or 0
+    cpu_text = f", {cpu / 60:.0f} CPU-minutes" if isinstance(cpu, (int, float)) else ""
+    total_cpu = (f"{(cpu + summary['cpu_time_s']) / 60:.0f} CPU-minutes, "
+                 if isinstance(cpu, (int, float)) and isinstance(summary.get("cpu_time_s"), (int, float)) else "")
+    return (f"\n| warm start | the weights of `{warm.get('checkpoint')}` (config `{warm.get('config')}`: {samples} samples"
+            f"{cpu_text}); the rows above count this run only; in all: {total_cpu}"
+            f"{samples + int(summary.get('samples_seen') or 0)} samples |")
 
 
 def main(argv=None) -> int:
@@ -263,9 +323,13 @@ def main(argv=None) -> int:
                         help="training.evaluate report(s) to put in the card (one per noise preset)")
     parser.add_argument("--bench-json", default=None, help="noisetail_addon bench report for the card")
     parser.add_argument("--no-check", action="store_true", help="skip the torch vs ONNX Runtime parity check")
+    parser.add_argument("--warm-started-from", default=None,
+                        help="the checkpoint this run's weights started from (training.ablate --init), for the card")
     args = parser.parse_args(argv)
     net, ckpt = load_checkpoint_model(args.checkpoint)
-    summary = training_summary(ckpt)
+    before = (torch.load(args.warm_started_from, map_location="cpu", weights_only=False)
+              if args.warm_started_from else None)
+    summary = training_summary(ckpt, before, args.warm_started_from)
     out = export_model(net, args.out, training=summary, opset=args.opset)
     if not args.no_check:
         error = parity_error(net, out)
@@ -381,7 +445,7 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
         "num_markers": spec.num_markers, "num_joints": spec.num_landmarks - spec.num_markers, "opset": opset,
         "version": __version__, **architecture_description(cfg),
         "gflop": f"{gflops(cfg, spec.num_landmarks):.3f}", "quantization": quantization,
-        "config": summary.get("config"),
+        "config": config_text(summary.get("config")),
         "corpus": (f"`{summary['corpus']}`" + corpus_minutes(summary["corpus"])) if summary.get("corpus")
         else "random poses (no corpus)",
         "preset": summary.get("preset"), "samples_seen": summary.get("samples_seen"),
@@ -392,6 +456,8 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
         "calibration": (f"; calibration poses (T, A and between) as {100 * summary['calibration_share']:.0f} % of frames"
                         if summary.get("calibration_share") else ""),
         "machine": summary.get("machine"), "val_set": summary.get("val_set"), "best_step": best.get("step"),
+        "selection": selection_text(summary), "warm_start_row": warm_start_row(summary),
+        "balance": balance_text(summary.get("balance")),
         "metrics_table": _metrics_table(evaluations or []), "speed": speed,
     }
     text = Template(CARD_TEMPLATE.read_text()).safe_substitute(values)
