@@ -1,6 +1,7 @@
 """ONNX export (training/export.py), run-time inference (core/infer) and the bench CLI (core/bench)."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import onnxruntime as ort
@@ -147,7 +148,8 @@ def test_bench_cli_and_model_card(exported, tmp_path, capsys):
 
 
 def test_card_counts_a_warm_start_and_names_the_exported_checkpoint():
-    from training.export import balance_text, selection_text, training_summary, warm_start_row
+    from training.ablate import variant_config
+    from training.export import balance_text, config_text, selection_text, training_summary, warm_start_row
 
     before = {"summary": {"config": "cpu_points", "samples_seen": 1000, "cpu_time_s": 600.0}, "config": {"source": {}}}
     ckpt = {"summary": {"config": "ablation_ours", "samples_seen": 500, "cpu_time_s": 300.0, "val_set": "bench:v",
@@ -161,3 +163,9 @@ def test_card_counts_a_warm_start_and_names_the_exported_checkpoint():
     assert "slerp oversampling" in balance_text(summary["balance"]) and "relevance weights" in balance_text(summary["balance"])
     plain = training_summary({"summary": {"best": {"step": 9}}, "step": 9, "config": {"source": {}}})
     assert warm_start_row(plain) == "" and selection_text(plain).endswith("at step 9") and "balance" not in plain
+    # the card names an ablation run's variant file, from the name training.ablate gave the run
+    args = SimpleNamespace(corpus=None, relevance=None, prior=None, bench_common=None, budget_steps=2,
+                           budget_cpu_minutes=None, budget_minutes=None, config="smoke")
+    name = variant_config("ours", args, {}, seed=1).name
+    assert "`training/configs/balanced_ours.json`" in config_text(name)
+    assert config_text("smoke") == "`smoke` (`training/configs`)" and config_text("nowhere") == "`nowhere`"

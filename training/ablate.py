@@ -53,7 +53,7 @@ from pathlib import Path
 import torch
 
 from training.configs import CONFIG_DIR, load_config, parse_override
-from training.train import LAST, VAL_LOG, Trainer
+from training.train import LAST, Trainer, read_val_log
 
 VARIANTS = ("base", "sampling", "relevance", "ours", "bmse", "random", "lerp", "slerp")
 DEFAULT_VARIANTS = ("base", "sampling", "relevance", "ours", "bmse", "random", "lerp")
@@ -67,6 +67,7 @@ CURVES = "ablation_curves.png"
 CURVE_METRIC = "joints_rmse_mm"  # the validation column the curves and the flatness use
 LATE_FRACTION = 0.2  # "the last fifth of the budget" for the flatness figure
 CLAIM_PAIR = ("base", "ours")  # the paper's claim compares these two
+RUN_NAME_PREFIX, SEED_SUFFIX = "ablation_", "_seed"  # a run's config name: ablation_<run>[_seed<k>]
 BENCHES = ("common", "tail")
 GROUPS = ("joints", "all")
 METRICS = (("rmse_mm", "RMSE mm"), ("pck1", "PCK1"), ("pck3", "PCK3"), ("pck7", "PCK7"))
@@ -101,7 +102,7 @@ def variant_config(run: str, args, extra: dict, seed: int | None = None):
                       "source.balance.prior": args.prior, "val.bench": args.bench_common})
     if args.budget_steps is not None:
         overrides.update(max_steps=args.budget_steps, max_time_s=None, max_cpu_s=None)
-    elif getattr(args, "budget_cpu_minutes", None) is not None:
+    elif args.budget_cpu_minutes is not None:
         overrides.update(max_steps=None, max_time_s=None, max_cpu_s=60.0 * args.budget_cpu_minutes)
     else:
         overrides.update(max_steps=None, max_time_s=60.0 * args.budget_minutes, max_cpu_s=None)
@@ -109,8 +110,16 @@ def variant_config(run: str, args, extra: dict, seed: int | None = None):
     if seed is not None:
         overrides["seed"] = seed
     cfg = load_config(args.config, overrides)
-    cfg.name = f"ablation_{run}" if seed is None else f"ablation_{run}_seed{seed}"
+    cfg.name = f"{RUN_NAME_PREFIX}{run}" if seed is None else f"{RUN_NAME_PREFIX}{run}{SEED_SUFFIX}{seed}"
     return cfg
+
+
+def variant_of_run_name(name: str | None) -> str | None:
+    """The run (variant config ``balanced_<run>``) an ablation run's config name stands for
+    (``ablation_ours_seed1`` -> ``ours``); None for a name ``variant_config`` did not make."""
+    if not name or not name.startswith(RUN_NAME_PREFIX):
+        return None
+    return name[len(RUN_NAME_PREFIX):].split(SEED_SUFFIX)[0]
 
 
 def run_directory(out: Path, run: str, seed: int | None) -> Path:
@@ -185,13 +194,7 @@ def table_rows(results: dict[str, list[dict]]) -> list[dict]:
 
 def validation_curve(run_dir: Path, metric: str = CURVE_METRIC) -> tuple[list[float], list[float]]:
     """(samples, metric) of a run's validation log (empty where there is none)."""
-    import csv
-
-    path = Path(run_dir) / VAL_LOG
-    if not path.exists():
-        return [], []
-    with path.open() as f:
-        rows = [r for r in csv.DictReader(f) if r.get(metric) not in (None, "")]
+    rows = [r for r in read_val_log(run_dir) if r.get(metric) not in (None, "")]
     return [float(r["samples"]) for r in rows], [float(r[metric]) for r in rows]
 
 
@@ -303,8 +306,9 @@ def write_chart(rows: list[dict], path: Path, title: str) -> Path:
     return path
 
 
-def write_curves(curves: dict[str, tuple[list[float], list[float]]], path: Path, title: str) -> Path:
-    """Every run's validation joints RMSE against samples seen (a run per line, a colour per variant)."""
+def write_curves(curves: list[tuple[str, str, list[float], list[float]]], path: Path, title: str) -> Path:
+    """Every run's validation joints RMSE against samples seen: ``curves`` holds (variant, label,
+    samples, values), a line per run, a colour per variant."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -313,8 +317,7 @@ def write_curves(curves: dict[str, tuple[list[float], list[float]]], path: Path,
     fig, ax = plt.subplots(figsize=(8, 5))
     colours: dict[str, str] = {}
     runs_drawn: dict[str, int] = {}  # a variant's second seed dashed, its third dotted, ...
-    for label, (samples, values) in curves.items():
-        variant = label.split(" ")[0]
+    for variant, label, samples, values in curves:
         colour = colours.setdefault(variant, f"C{len(colours)}")
         style = ("-", "--", ":", "-.")[runs_drawn.get(variant, 0) % 4]
         runs_drawn[variant] = runs_drawn.get(variant, 0) + 1
@@ -387,7 +390,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     done: dict[tuple[str, int | None], dict] = {}
     results: dict[str, list[dict]] = {v: [] for v in variants}
-    curves: dict[str, tuple[list[float], list[float]]] = {}
+    curves: list[tuple[str, str, list[float], list[float]]] = []
     for seed in seeds:
         for variant in variants:
             run = runs[variant]
@@ -404,7 +407,7 @@ def main(argv=None) -> int:
             r.setdefault("seed", r["config"].get("seed"))  # results written before --seeds carry it in the config
             samples, values = validation_curve(run_dir)
             r["late_change"] = late_change(samples, values)
-            curves[tag] = (samples, values)
+            curves.append((variant, tag, samples, values))
             results[variant].append(r)
             print(f"== {tag}: {r['summary']['steps']} steps; joints RMSE common {r['common']['joints']['rmse_mm']:.1f} mm, "
                   f"tail {r['tail']['joints']['rmse_mm']:.1f} mm", flush=True)

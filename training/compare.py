@@ -22,7 +22,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -124,12 +123,11 @@ def plot_curves(curves: dict[str, str], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from training.trainer import read_val_log
+
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     for name, run in curves.items():
-        log = Path(run) / "val_log.csv"
-        if not log.exists():
-            continue
-        rows = list(csv.DictReader(log.open()))
+        rows = read_val_log(run)
         if not rows or "cpu_s" not in rows[0]:
             continue
         cpu = [float(r["cpu_s"]) / 60 for r in rows]

@@ -275,15 +275,16 @@ def selection_text(summary: dict) -> str:
 
 
 def config_text(name: str | None) -> str:
-    """The card's training config: a file of ``training/configs``, or a run composed elsewhere
-    (``training.ablate`` names its runs ``ablation_<variant>``: the base config + a balanced_ file)."""
+    """The card's training config: a file of ``training/configs``, or a ``training.ablate`` run
+    (its base config + a ``balanced_<run>`` file)."""
+    from training.ablate import CONFIG_PREFIX, variant_of_run_name
     from training.configs import CONFIG_DIR
 
     if name and (CONFIG_DIR / f"{name}.json").exists():
         return f"`{name}` (`training/configs`)"
-    if name and name.startswith("ablation_"):
-        variant = name[len("ablation_"):].split("_seed")[0]
-        return f"`{name}` (`training.ablate`: the base config + `training/configs/balanced_{variant}.json`)"
+    run = variant_of_run_name(name)
+    if run is not None:
+        return f"`{name}` (`training.ablate`: the base config + `training/configs/{CONFIG_PREFIX}{run}.json`)"
     return f"`{name}`"
 
 
@@ -439,7 +440,6 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
                  f"{bench['threads']} ONNX Runtime threads on {bench['machine']['cpu']} (load average "
                  f"{[round(x, 1) for x in bench['machine']['load_average'] or []]}); batch {thr['batch']}: "
                  f"{thr['frames_per_s']:.0f} frames/s.")
-    best = summary.get("best", {}) or {}
     values = {
         "model_file": model_file, "num_landmarks": spec.num_landmarks, "layout": spec.layout,
         "num_markers": spec.num_markers, "num_joints": spec.num_landmarks - spec.num_markers, "opset": opset,
@@ -455,7 +455,7 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
         "extra_credits": corpus_credits(summary.get("corpus")),
         "calibration": (f"; calibration poses (T, A and between) as {100 * summary['calibration_share']:.0f} % of frames"
                         if summary.get("calibration_share") else ""),
-        "machine": summary.get("machine"), "val_set": summary.get("val_set"), "best_step": best.get("step"),
+        "machine": summary.get("machine"), "val_set": summary.get("val_set"),
         "selection": selection_text(summary), "warm_start_row": warm_start_row(summary),
         "balance": balance_text(summary.get("balance")),
         "metrics_table": _metrics_table(evaluations or []), "speed": speed,

@@ -57,7 +57,7 @@ from training.sources import (  # noqa: F401
     synth_config_for,
 )
 from training.trainer import (  # noqa: F401
-    BEST, CURVES, LAST, LAYOUT_FALLBACKS, SUMMARY, TRAIN_LOG, VAL_LOG, Trainer, autocast, pick_device,
+    BEST, CURVES, LAST, LAYOUT_FALLBACKS, SUMMARY, TRAIN_LOG, VAL_LOG, Trainer, autocast, pick_device, read_val_log,
     resolve_layout, rng_states, seed_everything, set_rng_states, write_curves,
 )
 from training.validation import (  # noqa: F401

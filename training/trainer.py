@@ -420,6 +420,15 @@ def snapshot_name(cpu_s: float) -> str:
     return f"cpu_{cpu_s / 60:g}min.pt"
 
 
+def read_val_log(run_dir: str | Path) -> list[dict]:
+    """The rows of a run's ``val_log.csv`` (strings, as written); empty where the run has none."""
+    path = Path(run_dir) / VAL_LOG
+    if not path.exists():
+        return []
+    with path.open(newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
 def _append_csv(path: Path, row: dict) -> None:
     new = not path.exists()
     with open(path, "a", newline="") as handle:
