@@ -417,6 +417,40 @@ def test_layout_randomization(body, layout):
     assert moved.max() < 0.06 and (moved > 1e-3).float().mean() > 0.5  # jittered, but nearby
 
 
+def test_layout_randomization_canonical_share(body, layout):
+    """A share of the samples keeps the canonical layout's own markers, exactly; the rest are random."""
+    extra = [LayoutMarker(f"X{i}", int(v)) for i, v in enumerate(range(100, 2100, 100))]
+    wider = Layout("wider", layout.body, list(layout.markers) + extra, list(layout.joints))
+    frames = _frames(np.random.default_rng(21), 400)
+
+    def synth(share):
+        config = preset("clean", resolution=16)
+        config.layout_randomization.enabled = True
+        config.layout_randomization.count = (10, 15)
+        config.layout_randomization.canonical_share = share
+        return Synthesizer(body, layout, config, seed=21, input_layout=wider).synthesize(frames)
+
+    every = synth(1.0)
+    num = layout.num_markers
+    assert torch.equal(every.mask.sum(1), torch.full((400,), num))
+    assert torch.allclose(every.cloud[:, :num].sort(dim=1).values, every.targets_world[:, :num].sort(dim=1).values)
+    labels = [wider.marker_labels[i] for i in every.cloud_labels[0, :num].tolist()]
+    assert sorted(labels) == sorted(layout.marker_labels)  # cloud labels name input-layout slots
+
+    half = synth(0.5)
+    canonical = (half.mask.sum(1) == num) & (half.cloud_labels[:, :num] < num).all(1)
+    assert 0.4 < canonical.float().mean() < 0.6
+    counts = half.mask.sum(1)[~canonical]
+    assert counts.min() >= 10 and counts.max() <= 15
+
+    narrow = Layout("narrow", layout.body, list(layout.markers)[1:], list(layout.joints))
+    config = preset("clean", resolution=16)
+    config.layout_randomization.enabled = True
+    config.layout_randomization.canonical_share = 0.5
+    with pytest.raises(ValueError, match=f"missing: {layout.marker_labels[0]}"):
+        Synthesizer(body, layout, config, input_layout=narrow)
+
+
 def test_motion_source_and_benchset(tmp_path, body, layout):
     from training.data import benchset
 

@@ -72,6 +72,10 @@ class LayoutRandomizationConfig:
     layout: str = "superset"
     count: tuple[int, int] = (30, 60)  # markers drawn per sample (clamped to the layout's size)
     radius: float = 0.02  # metres: each marker moves to a random rest-pose vertex this close
+    # Share of the samples whose input markers are the canonical layout itself (all of its markers,
+    # its own placement), so a model for that layout learns other placements without unlearning it.
+    # Needs every canonical label in ``layout``; 0 keeps the stream of earlier runs bit for bit.
+    canonical_share: float = 0.0
 
 
 @dataclass

@@ -183,6 +183,7 @@ class Synthesizer:
         if self.placement is not None:
             self.candidate_slots = as_long(inverse[num_target:].reshape(self.placement.candidates.shape))
             self.candidate_counts = as_long(self.placement.counts)
+            self.canonical_slots = as_long(self._canonical_slots()) if randomization.canonical_share > 0 else None
         self.joint_ids = as_long([body.joint_index(n) for n in layout.joints])
         self.joint_perm = mirror_label_permutation(body.joint_names)
         self.renderer = DepthRenderer(self.config.render, self.device)
@@ -223,6 +224,7 @@ class Synthesizer:
                 inputs, present = markers, torch.ones(markers.shape[:2], dtype=torch.bool, device=dev)
             else:
                 inputs, present = self._randomized_inputs(verts, normals, rot)
+                inputs, present = self._canonical_rows(inputs, present, markers)
         with timer("corruption"):
             bad = corrupt(inputs, present, config.corruption, self.gen)
             cloud, mask, labels = self._assemble_cloud(bad)
@@ -270,6 +272,30 @@ class Synthesizer:
         markers = markers_on_skin(take(verts), take(normals), self.input_distances, self.input_offsets,
                                   None if rot is None else take(rot))
         return markers, chosen
+
+    def _canonical_slots(self) -> list[int]:
+        """For each canonical marker, the input-layout slot of the same label."""
+        slot = {label: i for i, label in enumerate(self.input_layout.marker_labels)}
+        missing = [label for label in self.layout.marker_labels if label not in slot]
+        if missing:
+            raise ValueError(f"layout_randomization.canonical_share needs every marker of layout "
+                             f"'{self.layout.name}' in the randomization layout '{self.input_layout.name}'; "
+                             f"missing: {', '.join(missing)}")
+        return [slot[label] for label in self.layout.marker_labels]
+
+    def _canonical_rows(self, inputs, present, canonical):
+        """Replace a ``canonical_share`` of the samples by the canonical markers, each in the input
+        slot of its label (so the cloud's labels stay input-layout labels)."""
+        if self.canonical_slots is None:
+            return inputs, present
+        batch, dev = inputs.shape[0], inputs.device
+        rows = torch.rand(batch, generator=self.gen, device=dev) < self.config.layout_randomization.canonical_share
+        own_inputs = inputs.clone()
+        own_inputs[:, self.canonical_slots] = canonical
+        own_present = torch.zeros_like(present)
+        own_present[:, self.canonical_slots] = True
+        return (torch.where(rows[:, None, None], own_inputs, inputs),
+                torch.where(rows[:, None], own_present, present))
 
     def _assemble_cloud(self, bad):
         """Real visible markers and ghosts, shuffled with the real points first, NaN padded."""
