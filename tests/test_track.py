@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from noisetail_addon.core.pipeline import (
 )
 from noisetail_addon.core.track import TRACK_STATES, associate, point_labels
 from noisetail_addon.core.track.discover import discover_markers
+from noisetail_addon.core.track.tracker import half_turn_partners
 
 EXAMPLE_C3D = Path(__file__).resolve().parents[1] / "noisetail_addon" / "assets" / "examples" / "cmu_01_01_10s.c3d"
 
@@ -115,6 +117,49 @@ def test_tracking_labels_raw_points_and_leaves_ghosts(example, model):
     # The fitted body is close to the recorded markers.
     err = np.linalg.norm(result.fitted_landmarks[:, :layout.num_markers] - truth, axis=-1)
     assert np.nanmedian(err) < 0.02
+
+
+def test_half_turn_partners_pair_front_with_back_and_left_with_right(example):
+    _, body, layout, _ = example
+    fl = LayoutLandmarks(body, layout)
+    partner = half_turn_partners(fl(np.zeros(body.num_betas)).reshape(-1, 3), fl.num_markers)
+    names = layout.landmark_labels
+    turned = {names[i]: names[j] for i, j in enumerate(partner)}
+    for a, b in (("LFHD", "RBHD"), ("RFHD", "LBHD"), ("CLAV", "C7"), ("STRN", "T10"), ("LSHO", "RSHO"),
+                 ("LKNE", "RKNE"), ("left_knee", "right_knee"), ("left_shoulder", "right_shoulder")):
+        assert turned[a] == b and turned[b] == a
+    assert turned["pelvis"] == "pelvis" and turned["head"] == "head"
+    assert (partner[:fl.num_markers] < fl.num_markers).all() and (partner[fl.num_markers:] >= fl.num_markers).all()
+
+
+class _BackwardsNetwork:
+    """The shipped model with its landmarks relabeled by the half turn: a network that faces
+    every body the wrong way (points right, labels turned), as the shipped one does NexGen test1."""
+
+    def __init__(self, model, partner):
+        self.model, self.partner = model, partner
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def predict(self, clouds, mask=None):
+        est = self.model.predict(clouds, mask)
+        p = self.partner
+        return replace(est, positions=est.positions[:, p], sigma=est.sigma[:, p], confidence=est.confidence[:, p],
+                       assignment=None if est.assignment is None else est.assignment[:, p])
+
+
+def test_tracking_recovers_from_a_network_that_faces_the_body_backwards(example, model):
+    take, body, layout, truth = example
+    fl = LayoutLandmarks(body, layout)
+    backwards = _BackwardsNetwork(model, half_turn_partners(fl(np.zeros(body.num_betas)).reshape(-1, 3),
+                                                            fl.num_markers))
+    raw, point_truth = _raw(take, truth)
+    result = solve_take(raw, backwards, body, layout, options=SolveOptions(calibrate=False))
+    scores = labeling_metrics(result.point_labels, point_truth)
+    assert scores["f1"] > 0.95, scores
+    err = np.linalg.norm(result.fitted_landmarks[:, :layout.num_markers] - truth, axis=-1)
+    assert np.nanmedian(err) < 0.03
 
 
 def test_tracking_with_calibration_writes_a_reusable_layout(example, model, tmp_path):

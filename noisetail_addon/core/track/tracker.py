@@ -184,6 +184,8 @@ class Tracker:
         self.track_fit = replace(fo, stage1_iterations=o.track_stage1, stage2_iterations=o.track_stage2)
         self.seed_fit = replace(fo, stage1_iterations=o.seed_stage1, stage2_iterations=o.seed_stage2)
         self.refit = replace(fo, stage1_iterations=o.refit_stage1, stage2_iterations=o.refit_stage2)
+        self.turn_partner = half_turn_partners(fitter.fl(np.zeros(fitter.num_betas)).reshape(-1, 3),
+                                               self.num_markers)
 
     # ------------------------------------------------------------------ pieces
     def targets_from(self, points: np.ndarray, assign: np.ndarray) -> np.ndarray:
@@ -272,12 +274,20 @@ class Tracker:
           body labels every marker as its mirror partner and still explains the cloud);
         - the rest pose (a T-pose) rigidly aligned to the network's landmarks: every take opens
           in a calibration pose, where a weak network is worst (arms bent at the face where the
-          actor holds them out) but its torso is right.
+          actor holds them out) but its torso is right;
+        - (cold seeds only) the body fitted to the network's landmarks relabeled by that half
+          turn (each landmark takes its ``turn_partner``'s prediction): where the network faced
+          the body the wrong way its points are right but its labels turned, and turning the
+          labels keeps the limbs where the points are (turning the fitted body puts an arm the
+          network placed right on the wrong side). NexGen test1, a subject the shipped network
+          faces backwards, is solved only this way.
         ``init``: (rot, trans) to start the network fit from (a re-acquired frame starts from its
         track's last pose: a few iterations instead of a cold fit)."""
         chunk = self.options.chunk
         count = len(idx)
-        num_hypotheses = 3
+        # A re-acquired frame starts from its track's pose, which already faces the right way.
+        relabel = init is None
+        num_hypotheses = 4 if relabel else 3
         hypotheses = _Frames(num_hypotheses * count, self.num_markers, self.num_landmarks, frames.rot.shape[1])
         hypotheses.state[:] = np.tile(frames.state[idx], num_hypotheses)
         rows_all = np.arange(num_hypotheses * count)
@@ -292,12 +302,18 @@ class Tracker:
             turned[:, 0] = _half_turn_about(fit.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ fit.rot_local[:, 0]
             rest_rot, rest_trans = self.fitter.initial_alignment(network_targets[sl], np.broadcast_to(
                 self.fitter.body._betas(betas), (len(fit.trans), self.fitter.num_betas)))
-            starts = ((fit.rot_local, fit.trans), (turned, fit.trans), (rest_rot, rest_trans))
-            for h, (rot, trans) in enumerate(starts):
+            starts = [(fit.rot_local, fit.trans, fit.sigma), (turned, fit.trans, fit.sigma),
+                      (rest_rot, rest_trans, fit.sigma)]
+            if relabel:
+                partner = self.turn_partner
+                relabeled = self.fitter.fit(network_targets[sl][:, partner], betas=betas, options=self.seed_fit,
+                                            sigma_seed=None if network_sigma is None else network_sigma[sl][:, partner])
+                starts.append((relabeled.rot_local, relabeled.trans, relabeled.sigma))
+            for h, (rot, trans, sigma) in enumerate(starts):
                 rows = np.arange(start, min(start + chunk, count)) + h * count
-                hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, trans, fit.sigma
+                hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, trans, sigma
                 hypotheses.body[rows] = self.body_markers(betas, rot, trans)
-                gates[rows] = self.body_gate(fit.sigma)
+                gates[rows] = self.body_gate(sigma)
         all_points = np.concatenate([points] * num_hypotheses)
         for _ in range(self.options.seed_rounds):
             self.associate_batch(hypotheses.body, gates, all_points, hypotheses, rows_all)
@@ -306,6 +322,22 @@ class Tracker:
         score = (self.score(hypotheses) - np.clip(hypotheses.residual, 0, 1)).reshape(num_hypotheses, count)
         pick = np.argmax(score, axis=0) * count + np.arange(count)
         frames.copy_rows(hypotheses, idx, pick)
+
+
+def half_turn_partners(rest_landmarks: np.ndarray, num_markers: int) -> np.ndarray:
+    """(L,) for each landmark of a rest-pose body (Y up) the one nearest where a half turn about
+    the vertical axis through the markers' centre takes it: markers among markers, joints among
+    joints (LFHD -> RBHD, CLAV -> C7, left_knee -> right_knee). A body seen from behind is this
+    relabeling of the body seen from the front."""
+    rest = np.asarray(rest_landmarks, dtype=np.float64)
+    centre = rest[:num_markers].mean(axis=0)
+    turned = rest * np.array([-1.0, 1.0, -1.0]) + 2.0 * centre * np.array([1.0, 0.0, 1.0])
+    partner = np.empty(len(rest), dtype=np.int64)
+    for group in (np.arange(num_markers), np.arange(num_markers, len(rest))):
+        if len(group):
+            distance = np.linalg.norm(turned[group][:, None] - rest[group][None], axis=-1)
+            partner[group] = group[np.argmin(distance, axis=1)]
+    return partner
 
 
 def _half_turn_about(axis: np.ndarray) -> np.ndarray:
