@@ -161,6 +161,12 @@ def test_card_counts_a_warm_start_and_names_the_exported_checkpoint():
     assert "prev/best.pt" in row and "1000 samples" in row and "in all: 15 CPU-minutes, 1500 samples" in row
     assert "the last checkpoint (step 9" in selection_text(summary) and "at step 7" in selection_text(summary)
     assert "slerp oversampling" in balance_text(summary["balance"]) and "relevance weights" in balance_text(summary["balance"])
+    # a chain of warm starts counts every stage
+    first = {"summary": {"config": "cpu_points", "samples_seen": 4000, "cpu_time_s": 1200.0}, "config": {"source": {}}}
+    chained = training_summary(ckpt, [("run1/best.pt", first), ("prev/best.pt", before)])
+    row = warm_start_row(chained)
+    assert "in all: 35 CPU-minutes, 5500 samples" in row and "`run1/best.pt` (4000 samples, 20 CPU-minutes)" in row
+    assert chained["warm_start"]["checkpoint"] == "prev/best.pt" and len(chained["warm_start"]["stages"]) == 2
     plain = training_summary({"summary": {"best": {"step": 9}}, "step": 9, "config": {"source": {}}})
     assert warm_start_row(plain) == "" and selection_text(plain).endswith("at step 9") and "balance" not in plain
     # the card names an ablation run's variant file, from the name training.ablate gave the run

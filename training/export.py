@@ -243,10 +243,12 @@ def load_checkpoint_model(path: str | Path, use_best: bool = True) -> tuple[Land
     return net.eval(), ckpt
 
 
-def training_summary(ckpt: dict, warm_started_from: dict | None = None, warm_start_path: str | None = None) -> dict:
+def training_summary(ckpt: dict, warm_started_from: dict | list | None = None,
+                     warm_start_path: str | None = None) -> dict:
     """The "noisetail.training" metadata from a checkpoint's record. ``warm_started_from``: the
     checkpoint whose weights this run started from (``training.ablate --init``), so that the card
-    counts what the weights saw before as well."""
+    counts what the weights saw before as well; or, for a chain of warm starts, a list of
+    (path, checkpoint) stages, earliest first (each started from the one before it)."""
     record = dict(ckpt.get("summary", {}))
     record.setdefault("config", ckpt.get("config", {}).get("name"))
     record.setdefault("samples_seen", int(ckpt.get("samples_seen", 0)))
@@ -257,10 +259,18 @@ def training_summary(ckpt: dict, warm_started_from: dict | None = None, warm_sta
     if record["source_kind"] == "balanced":
         record.setdefault("balance", {k: source.get("balance", {}).get(k) for k in ("weights", "oversample_share", "method")})
     if warm_started_from is not None:
-        before = training_summary(warm_started_from)
-        record["warm_start"] = {"checkpoint": warm_start_path, "config": before.get("config"),
-                                "samples_seen": before.get("samples_seen"), "cpu_time_s": before.get("cpu_time_s"),
-                                "wall_time_s": before.get("wall_time_s"), "corpus": before.get("corpus")}
+        stages = (warm_started_from if isinstance(warm_started_from, list)
+                  else [(warm_start_path, warm_started_from)])
+        befores = [training_summary(stage) for _, stage in stages]
+        total = lambda key: (sum(b[key] for b in befores)  # noqa: E731
+                             if all(isinstance(b.get(key), (int, float)) for b in befores) else None)
+        last = befores[-1]
+        record["warm_start"] = {"checkpoint": stages[-1][0], "config": last.get("config"),
+                                "samples_seen": total("samples_seen"), "cpu_time_s": total("cpu_time_s"),
+                                "wall_time_s": total("wall_time_s"), "corpus": last.get("corpus"),
+                                "stages": [{"checkpoint": path, "config": b.get("config"),
+                                            "samples_seen": b.get("samples_seen"), "cpu_time_s": b.get("cpu_time_s")}
+                                           for (path, _), b in zip(stages, befores)]}
     return record
 
 
@@ -307,6 +317,12 @@ def warm_start_row(summary: dict) -> str:
         return ""
     cpu, samples = warm.get("cpu_time_s"), warm.get("samples_seen") or 0
     cpu_text = f", {cpu / 60:.0f} CPU-minutes" if isinstance(cpu, (int, float)) else ""
+    stages = warm.get("stages") or []
+    if len(stages) > 1:
+        cpu_text += " over " + ", then ".join(
+            f"`{st.get('checkpoint')}` ({st.get('samples_seen')} samples"
+            + (f", {st['cpu_time_s'] / 60:.0f} CPU-minutes" if isinstance(st.get("cpu_time_s"), (int, float)) else "")
+            + ")" for st in stages)
     total_cpu = (f"{(cpu + summary['cpu_time_s']) / 60:.0f} CPU-minutes, "
                  if isinstance(cpu, (int, float)) and isinstance(summary.get("cpu_time_s"), (int, float)) else "")
     return (f"\n| warm start | the weights of `{warm.get('checkpoint')}` (config `{warm.get('config')}`: {samples} samples"
@@ -324,13 +340,13 @@ def main(argv=None) -> int:
                         help="training.evaluate report(s) to put in the card (one per noise preset)")
     parser.add_argument("--bench-json", default=None, help="noisetail_addon bench report for the card")
     parser.add_argument("--no-check", action="store_true", help="skip the torch vs ONNX Runtime parity check")
-    parser.add_argument("--warm-started-from", default=None,
-                        help="the checkpoint this run's weights started from (training.ablate --init), for the card")
+    parser.add_argument("--warm-started-from", action="append", default=[], metavar="CKPT",
+                        help="the checkpoint this run's weights started from (training.ablate --init), for the "
+                             "card; repeat for a chain of warm starts, earliest first")
     args = parser.parse_args(argv)
     net, ckpt = load_checkpoint_model(args.checkpoint)
-    before = (torch.load(args.warm_started_from, map_location="cpu", weights_only=False)
-              if args.warm_started_from else None)
-    summary = training_summary(ckpt, before, args.warm_started_from)
+    before = [(path, torch.load(path, map_location="cpu", weights_only=False)) for path in args.warm_started_from]
+    summary = training_summary(ckpt, before or None)
     out = export_model(net, args.out, training=summary, opset=args.opset)
     if not args.no_check:
         error = parity_error(net, out)
