@@ -156,7 +156,7 @@ def test_card_counts_a_warm_start_and_names_the_exported_checkpoint():
                         "best": {"step": 7}},
             "step": 9, "config": {"source": {"kind": "balanced",
                                              "balance": {"weights": True, "oversample_share": 0.25, "method": "slerp"}}}}
-    summary = training_summary(ckpt, before, "prev/best.pt")
+    summary = training_summary(ckpt, [("prev/best.pt", before)])
     row = warm_start_row(summary)
     assert "prev/best.pt" in row and "1000 samples" in row and "in all: 15 CPU-minutes, 1500 samples" in row
     assert "the last checkpoint (step 9" in selection_text(summary) and "at step 7" in selection_text(summary)

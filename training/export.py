@@ -243,12 +243,11 @@ def load_checkpoint_model(path: str | Path, use_best: bool = True) -> tuple[Land
     return net.eval(), ckpt
 
 
-def training_summary(ckpt: dict, warm_started_from: dict | list | None = None,
-                     warm_start_path: str | None = None) -> dict:
+def training_summary(ckpt: dict, warm_started_from: list[tuple[str, dict]] | None = None) -> dict:
     """The "noisetail.training" metadata from a checkpoint's record. ``warm_started_from``: the
-    checkpoint whose weights this run started from (``training.ablate --init``), so that the card
-    counts what the weights saw before as well; or, for a chain of warm starts, a list of
-    (path, checkpoint) stages, earliest first (each started from the one before it)."""
+    (path, checkpoint) stages this run's weights started from (``training.ablate --init``),
+    earliest first, each started from the one before it; the card counts what the weights saw
+    before as well."""
     record = dict(ckpt.get("summary", {}))
     record.setdefault("config", ckpt.get("config", {}).get("name"))
     record.setdefault("samples_seen", int(ckpt.get("samples_seen", 0)))
@@ -258,9 +257,8 @@ def training_summary(ckpt: dict, warm_started_from: dict | list | None = None,
     record.setdefault("source_kind", source.get("kind", "synth"))
     if record["source_kind"] == "balanced":
         record.setdefault("balance", {k: source.get("balance", {}).get(k) for k in ("weights", "oversample_share", "method")})
-    if warm_started_from is not None:
-        stages = (warm_started_from if isinstance(warm_started_from, list)
-                  else [(warm_start_path, warm_started_from)])
+    if warm_started_from:
+        stages = warm_started_from
         befores = [training_summary(stage) for _, stage in stages]
         total = lambda key: (sum(b[key] for b in befores)  # noqa: E731
                              if all(isinstance(b.get(key), (int, float)) for b in befores) else None)
@@ -346,7 +344,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     net, ckpt = load_checkpoint_model(args.checkpoint)
     before = [(path, torch.load(path, map_location="cpu", weights_only=False)) for path in args.warm_started_from]
-    summary = training_summary(ckpt, before or None)
+    summary = training_summary(ckpt, before)
     out = export_model(net, args.out, training=summary, opset=args.opset)
     if not args.no_check:
         error = parity_error(net, out)
