@@ -145,7 +145,7 @@ def cross_score(take_path: Path, layout_name: str, model_path: str | None, frame
     from noisetail_addon.core.io import read_take
     from noisetail_addon.core.layouts import LayoutLandmarks, load_layout
     from noisetail_addon.core.layouts.matching import marker_columns, match_markers
-    from noisetail_addon.core.pipeline import (SolveOptions, _frame_slice, _resolve_body, _resolve_layout,
+    from noisetail_addon.core.pipeline import (SolveOptions, frame_slice, resolve_body, resolve_layout,
                                                open_landmark_model, solve_take)
 
     started = time.perf_counter()
@@ -153,11 +153,11 @@ def cross_score(take_path: Path, layout_name: str, model_path: str | None, frame
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         take = read_take(take_path)
-    sl = _frame_slice(frames, take.num_frames)
+    sl = frame_slice(frames, take.num_frames)
     if sl != slice(0, take.num_frames):
         take = take.subset(sl)
-    body = _resolve_body(None)
-    model_layout = _resolve_layout(None, body, model)
+    body = resolve_body(None)
+    model_layout = resolve_layout(None, body, model)
     scored_layout = load_layout(layout_name, body)
     model_truth = match_markers(model_layout, take)
     rng = np.random.default_rng(seed)

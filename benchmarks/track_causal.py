@@ -22,7 +22,7 @@ from noisetail_addon.core.evaluate_real import unlabeled_take
 from noisetail_addon.core.io import read_take
 from noisetail_addon.core.layouts import load_layout
 from noisetail_addon.core.layouts.matching import match_markers
-from noisetail_addon.core.pipeline import SolveOptions, _make_fitter, model_landmarks, open_landmark_model
+from noisetail_addon.core.pipeline import SolveOptions, make_fitter, model_landmarks, open_landmark_model
 from noisetail_addon.core.track import CausalTracker, Tracker, TRACK_FORWARD, track_take
 import noisetail_addon.core.track.tracker as tracker_module
 
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     raw, point_truth = unlabeled_take(take, truth, [np.zeros((0, 3))] * take.num_frames, np.random.default_rng(0))
     points = raw.points
     model = open_landmark_model()
-    fitter = _make_fitter(body, layout, SolveOptions())
+    fitter = make_fitter(body, layout, SolveOptions())
     tracker = Tracker(fitter)
 
     def network_frame(frame_points):

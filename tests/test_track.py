@@ -23,7 +23,7 @@ from noisetail_addon.core.pipeline import (
 )
 from noisetail_addon.core.track import TRACK_STATES, associate, point_labels
 from noisetail_addon.core.track.discover import discover_markers
-from noisetail_addon.core.track.tracker import half_turn_partners
+from noisetail_addon.core.track.seed import half_turn_partners
 
 EXAMPLE_C3D = Path(__file__).resolve().parents[1] / "noisetail_addon" / "assets" / "examples" / "cmu_01_01_10s.c3d"
 

@@ -167,17 +167,17 @@ def marker_metrics(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, labels
 def evaluate_real(path, model=None, labeled: bool = False, corrupt: str | None = None, layout=None, body=None,
                   frames=None, seed: int = 0, options=None, progress=None) -> dict:
     from .io import read_take
-    from .pipeline import SolveError, _frame_slice, _resolve_body, _resolve_layout, solve_take
+    from .pipeline import SolveError, frame_slice, resolve_body, resolve_layout, solve_take
 
     if model is None and not labeled:
         raise SolveError("evaluate-real needs a landmark model: pass one (the CLI defaults to the shipped model), "
                          "or --labeled to evaluate the fitter alone on the recording's own labels")
     take = read_take(path) if not isinstance(path, MarkerTake) else path
-    sl = _frame_slice(frames, take.num_frames)
+    sl = frame_slice(frames, take.num_frames)
     if sl != slice(0, take.num_frames):
         take = take.subset(sl)
-    body = _resolve_body(body)
-    layout = _resolve_layout(layout, body, model)
+    body = resolve_body(body)
+    layout = resolve_layout(layout, body, model)
     truth = match_markers(layout, take)  # (F, M, 3)
     rng = np.random.default_rng(seed)
     matched = np.array(marker_columns(layout, take.labels)) >= 0
@@ -304,7 +304,7 @@ def add_evaluate_real_parser(subcommands):
 
 
 def run_evaluate_real_command(args) -> int:
-    from .pipeline import SolveError, SolveOptions, _Progress, open_landmark_model, stage_options
+    from .pipeline import SolveError, SolveOptions, Progress, open_landmark_model, stage_options
 
     model = None
     if not args.labeled:
@@ -313,7 +313,7 @@ def run_evaluate_real_command(args) -> int:
         except SolveError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-    progress = _Progress(args.quiet)
+    progress = Progress(args.quiet)
     try:
         report = evaluate_real(args.take, model, args.labeled, args.corrupt, args.layout, args.body, args.frames,
                                args.seed, SolveOptions(method=args.method, **stage_options(args)), progress=progress)

@@ -33,16 +33,11 @@ import numpy as np
 
 from ..fit.rowstats import row_nanmedian
 from .associate import associate, observed_markers
-
-TRACK_SEED = "seed"
-TRACK_FORWARD = "forward"
-TRACK_BACKWARD = "backward"
-TRACK_REACQUIRED = "reacquired"  # the network re-acquired the frame after tracking lost hold
-TRACK_LOST = "lost"  # solved, but neither tracking nor the network held the frame
-TRACK_UNUSABLE = "unusable"  # invalid frame or too few points
-TRACK_LABELS = "recorded_labels"  # the recording's own labels (a labeled solve)
-TRACK_STATES = (TRACK_SEED, TRACK_FORWARD, TRACK_BACKWARD, TRACK_REACQUIRED, TRACK_LOST, TRACK_UNUSABLE,
-                TRACK_LABELS)
+from .frames import (  # noqa: F401 - the states are part of this module's interface (core.track re-exports them)
+    TRACK_BACKWARD, TRACK_FORWARD, TRACK_LABELS, TRACK_LOST, TRACK_REACQUIRED, TRACK_SEED, TRACK_STATES,
+    TRACK_UNUSABLE, Frames,
+)
+from .seed import half_turn_partners, lane_bounds, seed_frames, seed_lanes
 
 
 @dataclass
@@ -123,41 +118,6 @@ class TrackResult:
         return observed_markers(points, self.point_of_marker)
 
 
-_FIELDS = ("assign", "conf", "dist", "rot", "trans", "sigma", "body", "residual", "marker_residual", "visible", "done",
-           "state")
-
-
-class _Frames:
-    """The per-frame arrays one pass writes."""
-
-    def __init__(self, num_frames, num_markers, num_landmarks, num_joints, state=TRACK_UNUSABLE):
-        self.assign = np.full((num_frames, num_markers), -1, dtype=np.int64)
-        self.conf = np.full((num_frames, num_markers), np.nan)
-        self.dist = np.full((num_frames, num_markers), np.nan)
-        self.rot = np.broadcast_to(np.eye(3), (num_frames, num_joints, 3, 3)).copy()
-        self.trans = np.zeros((num_frames, 3))
-        self.sigma = np.full((num_frames, num_landmarks), np.nan)
-        self.body = np.full((num_frames, num_markers, 3), np.nan)  # the fitted body's markers
-        self.residual = np.full(num_frames, np.inf)
-        self.marker_residual = np.full((num_frames, num_markers), np.nan)
-        self.visible = np.zeros(num_frames, dtype=np.int64)  # observed points in the frame
-        self.done = np.zeros(num_frames, dtype=bool)
-        self.state = np.full(num_frames, state, dtype=object)
-        self.tried = np.zeros(num_frames, dtype=bool)  # the network was asked for this frame (a step's output)
-
-    def count(self, idx=slice(None)):
-        return (self.assign[idx] >= 0).sum(-1)
-
-    def score(self, radius: float, idx=slice(None)):
-        """Assigned markers the fitted body explains within ``radius``."""
-        return ((self.assign[idx] >= 0) & (np.nan_to_num(self.marker_residual[idx], nan=np.inf) < radius)).sum(-1)
-
-    def copy_rows(self, other: "_Frames", rows, other_rows=None):
-        """This object's ``rows`` take ``other``'s ``other_rows`` (default: the same rows)."""
-        other_rows = rows if other_rows is None else other_rows
-        for name in _FIELDS:
-            getattr(self, name)[rows] = getattr(other, name)[other_rows]
-
 
 def _stages(options) -> tuple[int, ...]:
     """The fit stages that have iterations to run."""
@@ -205,13 +165,13 @@ class Tracker:
         s = np.nan_to_num(sigma[..., :self.num_markers], nan=0.0)
         return np.clip(o.gate_sigmas * s, o.gate_body, o.gate_body_max)
 
-    def associate_batch(self, predicted, gates, points, frames: _Frames, idx):
+    def associate_batch(self, predicted, gates, points, frames: Frames, idx):
         frames.visible[idx] = np.isfinite(points).all(-1).sum(-1)
         for k, f in enumerate(idx):
             a = associate(predicted[k], points[k], gates[k])
             frames.assign[f], frames.conf[f], frames.dist[f] = a.point_of_marker, a.confidence, a.distance
 
-    def fit_assigned(self, points, frames: _Frames, idx, betas, init, options, sigma_seed=None):
+    def fit_assigned(self, points, frames: Frames, idx, betas, init, options, sigma_seed=None):
         """Fit the body to each frame's assigned points (chunked); store pose, sigma, body markers."""
         chunk = self.options.chunk
         for start in range(0, len(idx), chunk):
@@ -253,10 +213,10 @@ class Tracker:
         gates = np.where(seen, o.gate_tracked, o.gate_body)
         return predicted, gates
 
-    def score(self, frames: _Frames, idx=slice(None)) -> np.ndarray:
+    def score(self, frames: Frames, idx=slice(None)) -> np.ndarray:
         return frames.score(self.options.explained_radius, idx)
 
-    def holds(self, frames: _Frames, idx, typical: int) -> np.ndarray:
+    def holds(self, frames: Frames, idx, typical: int) -> np.ndarray:
         """Tracking holds a frame that assigned most of the markers it could (the take's typical
         count, or fewer where fewer points were recorded) with a low residual. Counted on
         assignments, not on the explained score, so that shifted or noisy points (which the
@@ -264,96 +224,6 @@ class Tracker:
         o = self.options
         expected = np.minimum(typical, frames.visible[idx])
         return (frames.count(idx) >= o.hold_fraction * expected) & (frames.residual[idx] <= o.hold_residual)
-
-    def seed_frames(self, points, network_targets, network_sigma, betas, frames: _Frames, idx, init=None):
-        """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds,
-        from three starting bodies per frame, keeping the one that explains most recorded points:
-        - the body fitted to the network's landmarks;
-        - that body turned half a turn about its own vertical axis: a marker cloud is nearly
-          front/back symmetric and the network sometimes faces the body the wrong way (a turned
-          body labels every marker as its mirror partner and still explains the cloud);
-        - the rest pose (a T-pose) rigidly aligned to the network's landmarks: every take opens
-          in a calibration pose, where a weak network is worst (arms bent at the face where the
-          actor holds them out) but its torso is right;
-        - (cold seeds only) the body fitted to the network's landmarks relabeled by that half
-          turn (each landmark takes its ``turn_partner``'s prediction): where the network faced
-          the body the wrong way its points are right but its labels turned, and turning the
-          labels keeps the limbs where the points are (turning the fitted body puts an arm the
-          network placed right on the wrong side). NexGen test1, a subject the shipped network
-          faces backwards, is solved only this way.
-        ``init``: (rot, trans) to start the network fit from (a re-acquired frame starts from its
-        track's last pose: a few iterations instead of a cold fit)."""
-        chunk = self.options.chunk
-        count = len(idx)
-        # A re-acquired frame starts from its track's pose, which already faces the right way.
-        relabel = init is None
-        num_hypotheses = 4 if relabel else 3
-        hypotheses = _Frames(num_hypotheses * count, self.num_markers, self.num_landmarks, frames.rot.shape[1])
-        hypotheses.state[:] = np.tile(frames.state[idx], num_hypotheses)
-        rows_all = np.arange(num_hypotheses * count)
-        gates = np.full((num_hypotheses * count, self.num_markers), self.options.gate_body)
-        for start in range(0, count, chunk):
-            sl = slice(start, start + chunk)
-            fit = self.fitter.fit(network_targets[sl], betas=betas,
-                                  options=self.seed_fit if init is None else self.refit,
-                                  init=None if init is None else (init[0][sl], init[1][sl]),
-                                  sigma_seed=None if network_sigma is None else network_sigma[sl])
-            turned = fit.rot_local.copy()
-            turned[:, 0] = _half_turn_about(fit.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ fit.rot_local[:, 0]
-            rest_rot, rest_trans = self.fitter.initial_alignment(network_targets[sl], np.broadcast_to(
-                self.fitter.body._betas(betas), (len(fit.trans), self.fitter.num_betas)))
-            starts = [(fit.rot_local, fit.trans, fit.sigma), (turned, fit.trans, fit.sigma),
-                      (rest_rot, rest_trans, fit.sigma)]
-            if relabel:
-                partner = self.turn_partner
-                relabeled = self.fitter.fit(network_targets[sl][:, partner], betas=betas, options=self.seed_fit,
-                                            sigma_seed=None if network_sigma is None else network_sigma[sl][:, partner])
-                starts.append((relabeled.rot_local, relabeled.trans, relabeled.sigma))
-            for h, (rot, trans, sigma) in enumerate(starts):
-                rows = np.arange(start, min(start + chunk, count)) + h * count
-                hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, trans, sigma
-                hypotheses.body[rows] = self.body_markers(betas, rot, trans)
-                gates[rows] = self.body_gate(sigma)
-        all_points = np.concatenate([points] * num_hypotheses)
-        for _ in range(self.options.seed_rounds):
-            self.associate_batch(hypotheses.body, gates, all_points, hypotheses, rows_all)
-            self.fit_assigned(all_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), self.refit)
-            gates = self.body_gate(hypotheses.sigma)
-        score = (self.score(hypotheses) - np.clip(hypotheses.residual, 0, 1)).reshape(num_hypotheses, count)
-        pick = np.argmax(score, axis=0) * count + np.arange(count)
-        frames.copy_rows(hypotheses, idx, pick)
-
-
-def half_turn_partners(rest_landmarks: np.ndarray, num_markers: int) -> np.ndarray:
-    """(L,) for each landmark of a rest-pose body (Y up) the one nearest where a half turn about
-    the vertical axis through the markers' centre takes it: markers among markers, joints among
-    joints (LFHD -> RBHD, CLAV -> C7, left_knee -> right_knee). A body seen from behind is this
-    relabeling of the body seen from the front."""
-    rest = np.asarray(rest_landmarks, dtype=np.float64)
-    centre = rest[:num_markers].mean(axis=0)
-    turned = rest * np.array([-1.0, 1.0, -1.0]) + 2.0 * centre * np.array([1.0, 0.0, 1.0])
-    partner = np.empty(len(rest), dtype=np.int64)
-    for group in (np.arange(num_markers), np.arange(num_markers, len(rest))):
-        if len(group):
-            distance = np.linalg.norm(turned[group][:, None] - rest[group][None], axis=-1)
-            partner[group] = group[np.argmin(distance, axis=1)]
-    return partner
-
-
-def _half_turn_about(axis: np.ndarray) -> np.ndarray:
-    """(B, 3) unit axes -> (B, 3, 3) rotations by pi about them: 2 a a^T - I."""
-    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
-    return 2.0 * axis[:, :, None] * axis[:, None, :] - np.eye(3)
-
-
-def _lane_bounds(usable: np.ndarray, fps: float, options: TrackOptions) -> list[tuple[int, int]]:
-    frames = np.flatnonzero(usable)
-    if len(frames) == 0:
-        return []
-    spacing = max(1, int(round(options.seed_spacing_s * fps)))
-    count = int(np.clip(len(frames) // spacing, 1, options.max_lanes))
-    parts = [p for p in np.array_split(frames, count) if len(p)]
-    return [(int(p[0]), int(p[-1]) + 1) for p in parts]
 
 
 def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Tracker, network, betas=None,
@@ -367,7 +237,7 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
     fitter = tracker.fitter
     num_frames = len(points)
     timings = {"network_s": 0.0, "seed_s": 0.0, "track_s": 0.0, "repair_s": 0.0}
-    frames = _Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
+    frames = Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
     network_frames = 0
 
     def run_network(idx):
@@ -378,40 +248,14 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
         timings["network_s"] += time.perf_counter() - t0
         return targets, sigma
 
-    lanes = _lane_bounds(usable, fps, o)
+    lanes = lane_bounds(usable, fps, o)
     if not lanes:
         return _result(frames, np.zeros(fitter.body.num_betas) if betas is None else betas, 0, 0, timings,
                        o.explained_radius)
 
     # ------------------------------------------------------------ seeds
     started = time.perf_counter()
-    window = max(1, int(round(o.seed_window_s * fps)))
-    candidates = []
-    for a, b in lanes:
-        span = np.flatnonzero(usable[a:min(b, a + window)]) + a
-        pick = span[np.linspace(0, len(span) - 1, min(o.seed_candidates, len(span))).round().astype(int)]
-        candidates.append(np.unique(pick))
-    cand = np.concatenate(candidates)
-    net_targets, net_sigma = run_network(cand)
-    if betas is None:
-        count = min(shape_frames, len(cand))
-        counts = np.isfinite(net_targets).all(-1).sum(1)
-        pick = np.array_split(np.arange(len(cand)), count)
-        shape_rows = np.array([p[np.argmax(counts[p])] for p in pick if len(p)])
-        betas, _ = fitter.fit_shared_shape(net_targets[shape_rows], rounds=4, options=tracker.seed_fit,
-                                           sigma_seed=None if net_sigma is None else net_sigma[shape_rows])
-    betas = np.asarray(betas, dtype=np.float64)
-    tracker.seed_frames(points[cand], net_targets, net_sigma, betas, frames, cand)
-    seeds = []
-    for c in candidates:
-        score = tracker.score(frames, c) - np.clip(frames.residual[c], 0, 1)  # score first, residual breaks ties
-        seeds.append(int(c[np.argmax(score)]))
-    seeds = np.array(seeds)
-    typical = max(1, int(np.median(frames.count(seeds))))
-    kept = _Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
-    kept.copy_rows(frames, seeds)
-    kept.state[seeds] = TRACK_SEED
-    frames = kept
+    frames, seeds, betas, typical = seed_lanes(tracker, points, usable, fps, lanes, run_network, betas, shape_frames)
     timings["seed_s"] = time.perf_counter() - started - timings["network_s"]
 
     # ------------------------------------------------------------ every gap between seeds, both ways
@@ -481,7 +325,7 @@ class TrackState:
     def take(self, rows) -> "TrackState":
         return TrackState(*(getattr(self, f)[rows] for f in _STATE_ARRAYS), self.offset_smoothing)
 
-    def advance(self, rows, observed_now: np.ndarray, frames: "_Frames", frame_rows) -> None:
+    def advance(self, rows, observed_now: np.ndarray, frames: "Frames", frame_rows) -> None:
         """Rows ``rows`` moved on to ``frames``' rows ``frame_rows`` (their result is there)."""
         seen = np.isfinite(observed_now).all(-1)
         body_now = frames.body[frame_rows]
@@ -499,7 +343,7 @@ class TrackState:
 _STATE_ARRAYS = ("observed", "observed_before", "body", "body_before", "offset", "rot", "trans", "sigma")
 
 
-def start_state(points, frames: "_Frames", rows, offset_smoothing: float = 1.0) -> TrackState:
+def start_state(points, frames: "Frames", rows, offset_smoothing: float = 1.0) -> TrackState:
     """Tracks starting from ``frames``' rows (solved frames, e.g. seeds) with their points."""
     observed = observed_markers(points, frames.assign[rows])
     nan = np.full_like(observed, np.nan)
@@ -508,7 +352,7 @@ def start_state(points, frames: "_Frames", rows, offset_smoothing: float = 1.0) 
 
 
 def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, typical, run_network, names,
-          may_reacquire: np.ndarray | None = None) -> "_Frames":
+          may_reacquire: np.ndarray | None = None) -> "Frames":
     """One frame for each of B tracks: predict -> associate -> fit -> (re-acquire where lost).
     ``points_now`` (B, N, 3); ``run_network(rows) -> (targets, sigma)`` for rows of this batch.
     Returns the B frames' results."""
@@ -518,7 +362,7 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
                                        state.offset)
     sigma_gates = tracker.body_gate(state.sigma)
     gates = np.where(gates > tracker.options.gate_tracked, np.maximum(gates, sigma_gates), gates)
-    out = _Frames(batch, num_markers, tracker.num_landmarks, state.rot.shape[1])
+    out = Frames(batch, num_markers, tracker.num_landmarks, state.rot.shape[1])
     out.state = np.asarray(names, dtype=object).copy()
     local = np.arange(batch)
     tracker.associate_batch(predicted, gates, points_now, out, local)
@@ -536,15 +380,15 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     lost = np.flatnonzero(lost_mask)
     if len(lost) and run_network is not None:  # re-acquire: the network, then seed-style association
         targets, sigma = run_network(lost)
-        retry = _Frames(len(lost), num_markers, tracker.num_landmarks, state.rot.shape[1], TRACK_REACQUIRED)
-        tracker.seed_frames(points_now[lost], targets, sigma, betas, retry, np.arange(len(lost)),
+        retry = Frames(len(lost), num_markers, tracker.num_landmarks, state.rot.shape[1], TRACK_REACQUIRED)
+        seed_frames(tracker, points_now[lost], targets, sigma, betas, retry, np.arange(len(lost)),
                             init=None if tracker.options.reacquire_cold else (state.rot[lost], state.trans[lost]))
         better = tracker.score(retry) > tracker.score(out, lost)
         out.copy_rows(retry, lost[better], np.flatnonzero(better))
     return out
 
 
-def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typical, run_network, progress, cancel,
+def _run_tracks(tracker: Tracker, points, frames: Frames, tracks, betas, typical, run_network, progress, cancel,
                 total: int, keep_better: bool = False, interval: int = 1):
     """Step every track one frame at a time, all tracks together. A track: (start frame, the
     frames it visits in order, state name). ``keep_better``: a frame already labeled keeps its
@@ -581,7 +425,7 @@ def _run_tracks(tracker: Tracker, points, frames: _Frames, tracks, betas, typica
             break
 
 
-def _result(frames: _Frames, betas, typical, network_frames, timings, radius: float, holds=None) -> TrackResult:
+def _result(frames: Frames, betas, typical, network_frames, timings, radius: float, holds=None) -> TrackResult:
     holds = np.zeros(len(frames.done), dtype=bool) if holds is None else holds
     return TrackResult(frames.assign, frames.conf, frames.dist, frames.rot, frames.trans, frames.sigma,
                        frames.residual, holds, frames.score(radius), frames.state.astype(str), np.asarray(betas, dtype=np.float64),
@@ -642,13 +486,13 @@ class CausalTracker:
     def reset(self) -> None:
         self.state = None
 
-    def _acquire(self, points: np.ndarray) -> "_Frames":
+    def _acquire(self, points: np.ndarray) -> "Frames":
         tracker = self.tracker
-        out = _Frames(1, tracker.num_markers, tracker.num_landmarks, tracker.fitter.body.num_joints, TRACK_SEED)
+        out = Frames(1, tracker.num_markers, tracker.num_landmarks, tracker.fitter.body.num_joints, TRACK_SEED)
         if self.network is None:
             return out
         targets, sigma = self.network(points)
-        tracker.seed_frames(points[None], targets, sigma, self.betas, out, np.arange(1))
+        seed_frames(tracker, points[None], targets, sigma, self.betas, out, np.arange(1))
         return out
 
     def step(self, points) -> CausalFrame:

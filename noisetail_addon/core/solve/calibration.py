@@ -1,0 +1,94 @@
+"""The subject calibration stage: MoSh's placement step on the frames tracking labeled
+confidently, and the check that undoes label swaps a calibration would learn."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..body import BodyModel
+from ..io.take import MarkerTake
+from ..layouts import Layout, LayoutLandmarks
+from .result import SolveOptions
+
+
+@dataclass
+class Calibration:
+    betas: np.ndarray
+    report_summary: dict
+
+
+def calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout, opts: "SolveOptions"):
+    """The MoSh placement step on the frames tracking labeled confidently; None when too few."""
+    from ..layouts.calibrate import CalibrationOptions, calibrate_layout
+
+    labeled = tracked.labeled_points(np.asarray(take.points, dtype=np.float64))
+    confident = tracked.holds & (tracked.score >= 0.9 * max(tracked.typical_count, 1))
+    if confident.sum() < 20:
+        return None
+    options = CalibrationOptions(rounds=opts.calibration_rounds, frame_step=1, max_frames=opts.calibration_frames,
+                                 min_matched_fraction=0.25)
+    labeled_take = MarkerTake(points=labeled, fps=take.fps, valid=confident, labels=layout.marker_labels,
+                              source_path=take.source_path or "take", first_frame=take.first_frame)
+    try:
+        result = calibrate_layout(body, layout, labeled_take, options)
+    except ValueError:
+        return None
+    calibrated, relabeled = relabel_swapped_placements(body, layout, result.layout, result.betas)
+    summary = {"relabeled": relabeled, "frames": int(len(result.frames)), "seconds": result.seconds,
+               "rmse_before_mm": float(np.sqrt(np.nanmean(result.rmse_before ** 2)) * 1e3),
+               "rmse_after_mm": float(np.sqrt(np.nanmean(result.rmse_after ** 2)) * 1e3),
+               "betas": [float(b) for b in result.betas]}
+    return calibrated, result.betas, summary
+
+
+# A cycle of labels is re-assigned when the placements it needs lie this much closer (each, and in
+# all) to the shipped placements of the labels it takes.
+RELABEL_GAIN_FRACTION = 0.5
+RELABEL_MIN_GAIN_M = 0.03
+RELABEL_GATE_M = 0.15
+
+
+def relabel_swapped_placements(body: BodyModel, reference: Layout, calibrated: Layout, betas: np.ndarray):
+    """Undo label swaps that a calibration learned. When a first labeling swaps two nearby markers
+    (a wrist bar's two ends, say) over the whole take, the calibration moves each marker to the
+    other's site and the swap then explains the take perfectly. Compared in the rest pose, each
+    swapped marker's calibrated placement lies near the *other* label's reference placement: an
+    optimal assignment of calibrated placements to reference sites finds such cycles, and the
+    labels are given the placements of their own sites. Returns (layout, [relabelled cycles])."""
+    from scipy.optimize import linear_sum_assignment
+
+    def rest(layout):
+        return LayoutLandmarks(body, layout.with_joints([]))(betas)[0]
+
+    ours, theirs = rest(calibrated), rest(reference)
+    distance = np.linalg.norm(ours[:, None] - theirs[None], axis=-1)
+    cost = np.where(distance < RELABEL_GATE_M, distance, 10.0)
+    rows, cols = linear_sum_assignment(cost)
+    target = np.arange(len(ours))
+    target[rows] = cols
+    markers = list(calibrated.markers)
+    relabeled, seen = [], set()
+    for start in range(len(target)):
+        if start in seen or target[start] == start:
+            continue
+        cycle, i = [], start
+        while i not in seen:
+            seen.add(i)
+            cycle.append(i)
+            i = int(target[i])
+        before = distance[cycle, cycle].sum()
+        after = distance[cycle, target[cycle]].sum()
+        if after < RELABEL_GAIN_FRACTION * before and before - after > RELABEL_MIN_GAIN_M * len(cycle):
+            # the points labelled i are marker target[i]: that label takes i's placement
+            for i in cycle:
+                j = int(target[i])
+                m = calibrated.markers[i]
+                markers[j] = type(m)(calibrated.markers[j].label, m.vertex, m.distance_from_skin, m.offset)
+            relabeled.append([calibrated.markers[i].label for i in cycle])
+    if not relabeled:
+        return calibrated, []
+    return Layout(calibrated.name, calibrated.body, markers, list(calibrated.joints), calibrated.description,
+                  calibrated.source_path, dict(calibrated.extra)), relabeled
+
