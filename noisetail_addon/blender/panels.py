@@ -122,7 +122,8 @@ class NOISETAIL_PT_solve(_NoiseTailPanel, bpy.types.Panel):
             except ValueError:
                 report = {}
             box = layout.box()
-            for key in ("frames_solved", "frames_skipped", "residual_mm_mean", "residual_mm_p95", "seconds"):
+            for key in ("frames_solved", "frames_skipped", "residual_mm_mean", "residual_mm_p95", "seconds",
+                        "calibration"):
                 if key in report:
                     box.label(text=f"{key.replace('_', ' ')}: {report[key]}")
 

@@ -226,6 +226,11 @@ def summarize(motion, take=None, elapsed: float | None = None, cancelled: bool =
     for key, value in (motion.report or {}).items():
         if isinstance(value, (int, float, str, bool)) and key not in summary:
             summary[key] = value
+    from ..core.solve.report import calibration_line
+
+    line = calibration_line(motion.report or {})
+    if line:
+        summary["calibration"] = line
     return summary
 
 

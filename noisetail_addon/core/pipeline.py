@@ -76,7 +76,7 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
     timings = {}
     t0 = time.perf_counter()
     sigma_seed = confidences = None
-    tracked = calibration = None
+    tracked = calibration = calibration_note = None
     fitter = make_fitter(body, layout, opts)
     if model is None:
         if take.labels is None:
@@ -85,8 +85,8 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
         mode = "labeled"
         targets = labeled_targets(take, layout)
     elif opts.track:
-        tracked, layout, fitter, calibration = track_stage(take, model, body, layout, fitter, opts, timings,
-                                                           progress, cancel)
+        tracked, layout, fitter, calibration, calibration_note = track_stage(take, model, body, layout, fitter, opts,
+                                                                             timings, progress, cancel)
         targets, sigma_seed = tracked_targets(take, tracked, layout, model, opts, timings)
         mode = "tracked" if calibration is None else "tracked+calibrated"
     else:
@@ -115,7 +115,7 @@ def solve_take(take: MarkerTake, model=None, body=None, layout=None, frames=None
                                  model_name=model_name(model))
     if tracked is not None:
         result.report["tracking"] = tracking_report(tracked, layout)
-    if calibration is not None:
-        result.report["calibration"] = calibration.report_summary
+    if calibration_note is not None:
+        result.report["calibration"] = calibration_note
     result.calibrated_layout = layout if calibration is not None else None
     return result

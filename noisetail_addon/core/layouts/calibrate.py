@@ -205,7 +205,11 @@ class _Calibrator:
 
 
 def calibrate_layout(body: BodyModel, layout: Layout, take: MarkerTake, options: CalibrationOptions | None = None,
-                     progress: bool = False) -> CalibrationResult:
+                     progress: bool = False, init=None) -> CalibrationResult:
+    """MoSh's placement step: poses, one shape and each marker's placement fitted to the take's
+    labeled markers in rounds. ``init``: (rot (F, J, 3, 3), trans (F, 3), betas) per take frame to
+    start from (the tracking solve's bodies: the poses are then refined, not found from a rigid
+    alignment, which is most of a cold calibration's time)."""
     options = options or CalibrationOptions()
     started = time.perf_counter()
     layout.check_against(body)
@@ -213,6 +217,10 @@ def calibrate_layout(body: BodyModel, layout: Layout, take: MarkerTake, options:
     valid = np.ones(take.num_frames, bool) if take.valid is None else np.asarray(take.valid, bool)
     frames = _select_frames(observed_all, valid, options)
     cal = _Calibrator(body, layout, observed_all[frames], options, progress)
+    if init is not None:
+        rot, trans, betas = init
+        cal.rot, cal.trans = np.array(rot[frames], dtype=np.float64), np.array(trans[frames], dtype=np.float64)
+        cal.betas = np.array(betas, dtype=np.float64)
     cal.log(f"calibrating '{layout.name}' on {len(frames)} frames of {take.source_path} ({options.placement} placement)")
 
     def fit_body(label: str):

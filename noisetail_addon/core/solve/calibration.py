@@ -19,28 +19,58 @@ class Calibration:
     report_summary: dict
 
 
+# The calibration learns from frames whose points are labeled confidently: frames tracking held
+# with at least this share of the take's typical marker count assigned. Gated on the labeling,
+# not on how well the layout being replaced explains the points: a new subject's markers sit
+# further from the shipped sites than any such radius (CMU 02_05, HDM05: no frame passed one).
+CALIBRATION_COUNT_FRACTION = 0.9
+CALIBRATION_MIN_FRAMES = 20  # fewer confident frames than this: too little to place 41 markers
+
+
+def confident_frames(tracked) -> np.ndarray:
+    """(F,) bool: the frames the calibration may learn from (see ``CALIBRATION_COUNT_FRACTION``)."""
+    return tracked.holds & (tracked.count >= CALIBRATION_COUNT_FRACTION * max(tracked.typical_count, 1))
+
+
+def frame_ranges(mask: np.ndarray, first_frame: int = 0) -> list[list[int]]:
+    """[[start, stop], ...] (the take's frame numbers, stop exclusive) of each run of True."""
+    padded = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(padded))
+    return [[int(a) + first_frame, int(b) + first_frame] for a, b in zip(edges[::2], edges[1::2])]
+
+
 def calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout, opts: "SolveOptions"):
-    """The MoSh placement step on the frames tracking labeled confidently; None when too few."""
+    """The MoSh placement step on the frames tracking labeled confidently. Returns
+    ((layout, betas, summary) or None, a note: the frames used or why it was skipped)."""
     from ..layouts.calibrate import CalibrationOptions, calibrate_layout
 
     labeled = tracked.labeled_points(np.asarray(take.points, dtype=np.float64))
-    confident = tracked.holds & (tracked.score >= 0.9 * max(tracked.typical_count, 1))
-    if confident.sum() < 20:
-        return None
+    confident = confident_frames(tracked)
+    gate = (f"held by tracking with >= {CALIBRATION_COUNT_FRACTION:.0%} of the take's typical "
+            f"{tracked.typical_count} markers assigned")
+    if confident.sum() < CALIBRATION_MIN_FRAMES:
+        return None, {"skipped": f"only {int(confident.sum())} of {len(confident)} frames labeled confidently "
+                                 f"({gate}); {CALIBRATION_MIN_FRAMES} needed"}
     options = CalibrationOptions(rounds=opts.calibration_rounds, frame_step=1, max_frames=opts.calibration_frames,
                                  min_matched_fraction=0.25)
     labeled_take = MarkerTake(points=labeled, fps=take.fps, valid=confident, labels=layout.marker_labels,
                               source_path=take.source_path or "take", first_frame=take.first_frame)
     try:
-        result = calibrate_layout(body, layout, labeled_take, options)
-    except ValueError:
-        return None
+        result = calibrate_layout(body, layout, labeled_take, options,
+                                  init=(tracked.rot, tracked.trans, tracked.betas))
+    except ValueError as exc:
+        return None, {"skipped": f"the placement step failed on {int(confident.sum())} confident frames: {exc}"}
     calibrated, relabeled = relabel_swapped_placements(body, layout, result.layout, result.betas)
+    used = np.zeros(take.num_frames, dtype=bool)
+    used[np.asarray(result.frames, dtype=np.int64)] = True
     summary = {"relabeled": relabeled, "frames": int(len(result.frames)), "seconds": result.seconds,
+               "confident_frames": int(confident.sum()), "gate": gate,
+               "frames_used": [int(f) + take.first_frame for f in result.frames],
+               "frame_ranges_used": frame_ranges(used, take.first_frame),
                "rmse_before_mm": float(np.sqrt(np.nanmean(result.rmse_before ** 2)) * 1e3),
                "rmse_after_mm": float(np.sqrt(np.nanmean(result.rmse_after ** 2)) * 1e3),
                "betas": [float(b) for b in result.betas]}
-    return calibrated, result.betas, summary
+    return (calibrated, result.betas, summary), summary
 
 
 # A cycle of labels is re-assigned when the placements it needs lie this much closer (each, and in

@@ -73,15 +73,9 @@ def format_report(report: dict) -> str:
         lines.append(f"labeling: {tracking['frames_holding']}/{report['frames_total']} frames held by tracking "
                      f"({by}); median {tracking['assigned_markers_median']:.0f} of {tracking['layout_markers']} "
                      f"markers assigned; network run on {tracking['network_frames']} frames")
-    calibration = report.get("calibration")
-    if calibration:
-        extra = ""
-        if calibration.get("discovered"):
-            extra += f"; found {', '.join(calibration['discovered'])} away from the layout's sites"
-        if calibration.get("relabeled"):
-            extra += "; swapped back " + ", ".join("/".join(c) for c in calibration["relabeled"])
-        lines.append(f"subject calibration: marker RMSE {calibration['rmse_before_mm']:.1f} -> "
-                     f"{calibration['rmse_after_mm']:.1f} mm on {calibration['frames']} labeled frames{extra}")
+    line = calibration_line(report)
+    if line:
+        lines.append(line)
     ms = report.get("fit_ms_per_frame")
     lines.append(f"time {report['wall_s']:.1f} s ({report['fps']:.1f} frames/s overall"
                  + (f"; fit {ms:.2f} ms/frame wall, {report['fit_cpu_ms_per_frame']:.2f} ms/frame CPU)" if ms else ")"))
@@ -115,3 +109,23 @@ def write_preview(result: SolveResult, path: str | Path, body=None, count: int =
     return [int(f) for f in picks]
 
 
+
+
+def calibration_line(report: dict) -> str | None:
+    """One line on the subject calibration: what it learned from, or why it was skipped (never
+    silent: a solve that did not calibrate says so, and why)."""
+    calibration = report.get("calibration")
+    if not calibration:
+        return None
+    if "skipped" in calibration:
+        return f"subject calibration SKIPPED: {calibration['skipped']}"
+    extra = ""
+    if calibration.get("discovered"):
+        extra += f"; found {', '.join(calibration['discovered'])} away from the layout's sites"
+    if calibration.get("relabeled"):
+        extra += "; swapped back " + ", ".join("/".join(c) for c in calibration["relabeled"])
+    ranges = calibration.get("frame_ranges_used") or []
+    spans = ", ".join(f"{a}-{b - 1}" for a, b in ranges[:6]) + (", ..." if len(ranges) > 6 else "")
+    return (f"subject calibration: marker RMSE {calibration['rmse_before_mm']:.1f} -> "
+            f"{calibration['rmse_after_mm']:.1f} mm on {calibration['frames']} labeled frames"
+            + (f" (frames {spans}, of {calibration['confident_frames']} confident)" if spans else "") + extra)

@@ -18,10 +18,11 @@ from .result import SolveOptions
 
 
 def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter: BodyFitter,
-                    opts: "SolveOptions", timings: dict, progress, cancel):
+                opts: "SolveOptions", timings: dict, progress, cancel):
     """Label the raw points by tracking (core.track); with ``opts.calibrate``, calibrate the
     subject's marker placement on the confidently labeled frames and label again with it.
-    Returns (TrackResult, layout, fitter, calibration or None)."""
+    Returns (TrackResult, layout, fitter, calibration or None, the calibration's report: what
+    it learned from, or why it was skipped)."""
     from ..track import TrackOptions, Tracker, track_take
 
     points = np.asarray(take.points, dtype=np.float64)
@@ -40,6 +41,7 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
     if opts.calibrate and opts.calibration_window_s > 0:
         window = min(take.num_frames, max(1, int(round(opts.calibration_window_s * take.fps))))
     calibration = None
+    note = {"skipped": "off (the solve was asked not to calibrate the subject)"}
     betas = opts.betas
     passes = opts.calibration_passes if opts.calibrate else 0
     done_passes = 0
@@ -59,9 +61,11 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
         if final:
             break
         t0 = time.perf_counter()
-        calibrated = calibrate_subject(take.subset(slice(0, span)), tracked, body, layout, opts)
+        calibrated, pass_note = calibrate_subject(take.subset(slice(0, span)), tracked, body, layout, opts)
         timings["calibrate_s"] = timings.get("calibrate_s", 0.0) + time.perf_counter() - t0
         done_passes += 1
+        if calibration is None:  # a later pass that is skipped keeps the earlier pass's calibration
+            note = pass_note
         if calibrated is None:
             if span == take.num_frames:  # the whole take is labeled already
                 break
@@ -75,8 +79,10 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
                                                          tracked.trans[confident], points[confident],
                                                          tracked.point_of_marker[confident])
         summary["window_frames"] = int(span)
+        summary["passes"] = done_passes
         fitter = make_fitter(body, layout, opts)
         calibration = Calibration(betas, summary)
+        note = summary
         final = done_passes >= passes
     if passes == 0 and not (cancel is not None and cancel.is_set()):
         # Without calibration, a marker worn far from its layout site (beyond every gate) would
@@ -95,7 +101,9 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
                                  betas=betas, progress=progress, cancel=cancel)
             timings["track_total_s"] = timings.get("track_total_s", 0.0) + time.perf_counter() - t0
             tracked.discovered = list(found)
-    return tracked, layout, fitter, calibration
+    if cancel is not None and cancel.is_set() and calibration is None:
+        note = {"skipped": "the solve was cancelled before the subject was calibrated"}
+    return tracked, layout, fitter, calibration, note
 
 
 

@@ -11,8 +11,9 @@ from .frames import TRACK_SEED, Frames
 
 
 def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: Frames, idx, init=None):
-    """Network landmarks -> cold fit -> (associate -> refit to the assigned points) rounds,
-    from three starting bodies per frame, keeping the one that explains most recorded points:
+    """Network landmarks -> body fits from several starts (hypotheses) -> (associate -> refit to
+    the assigned points) rounds; each frame keeps the hypothesis with the best ``seed_score``
+    (points explained, then the body's plausibility). The starts:
     - the body fitted to the network's landmarks;
     - that body turned half a turn about its own vertical axis: a marker cloud is nearly
       front/back symmetric and the network sometimes faces the body the wrong way (a turned
@@ -20,39 +21,42 @@ def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: 
     - the rest pose (a T-pose) rigidly aligned to the network's landmarks: every take opens
       in a calibration pose, where a weak network is worst (arms bent at the face where the
       actor holds them out) but its torso is right;
-    - (cold seeds only) the body fitted to the network's landmarks relabeled by that half
-      turn (each landmark takes its ``turn_partner``'s prediction): where the network faced
-      the body the wrong way its points are right but its labels turned, and turning the
-      labels keeps the limbs where the points are (turning the fitted body puts an arm the
-      network placed right on the wrong side). NexGen test1, a subject the shipped network
-      faces backwards, is solved only this way.
-    ``init``: (rot, trans) to start the network fit from (a re-acquired frame starts from its
-    track's last pose: a few iterations instead of a cold fit)."""
+    - the body fitted to the network's landmarks relabeled by each of ``RELABELINGS`` (the whole
+      body, the lower or the upper body turned half a turn; legs, feet or arms swapped left for
+      right): where the network labeled a part the wrong way its points are right but their
+      labels are not, and relabeling keeps the limbs where the points are (turning or mirroring
+      the fitted body would move a limb the network placed right). NexGen test1, a subject the
+      shipped network faces backwards, is solved by the whole turn; CMU 02_05, whose lower body
+      it sees from behind, by the lower one.
+    ``init``: (rot, trans) to start the fits from (a re-acquired frame starts from its track's
+    last pose: a few iterations instead of a cold fit; it already faces the right way, so the
+    whole-body half turn is not tried)."""
     chunk = tracker.options.chunk
     count = len(idx)
-    # A re-acquired frame starts from its track's pose, which already faces the right way.
-    relabel = init is None
-    num_hypotheses = 4 if relabel else 3
+    maps = [m for name, m in tracker.relabelings.items() if init is None or name != "half_turn"]
+    num_hypotheses = 3 + len(maps)
     hypotheses = Frames(num_hypotheses * count, tracker.num_markers, tracker.num_landmarks, frames.rot.shape[1])
     hypotheses.state[:] = np.tile(frames.state[idx], num_hypotheses)
     rows_all = np.arange(num_hypotheses * count)
     gates = np.full((num_hypotheses * count, tracker.num_markers), tracker.options.gate_body)
+    options = tracker.seed_fit if init is None else tracker.refit
     for start in range(0, count, chunk):
         sl = slice(start, start + chunk)
-        fit = tracker.fitter.fit(network_targets[sl], betas=betas,
-                              options=tracker.seed_fit if init is None else tracker.refit,
-                              init=None if init is None else (init[0][sl], init[1][sl]),
-                              sigma_seed=None if network_sigma is None else network_sigma[sl])
-        turned = fit.rot_local.copy()
-        turned[:, 0] = _half_turn_about(fit.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ fit.rot_local[:, 0]
+        start_pose = None if init is None else (init[0][sl], init[1][sl])
+
+        def fit(order):
+            return tracker.fitter.fit(network_targets[sl][:, order], betas=betas, options=options, init=start_pose,
+                                      sigma_seed=None if network_sigma is None else network_sigma[sl][:, order])
+
+        own = fit(slice(None))
+        turned = own.rot_local.copy()
+        turned[:, 0] = _half_turn_about(own.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ own.rot_local[:, 0]
         rest_rot, rest_trans = tracker.fitter.initial_alignment(network_targets[sl], np.broadcast_to(
-            tracker.fitter.body._betas(betas), (len(fit.trans), tracker.fitter.num_betas)))
-        starts = [(fit.rot_local, fit.trans, fit.sigma), (turned, fit.trans, fit.sigma),
-                  (rest_rot, rest_trans, fit.sigma)]
-        if relabel:
-            partner = tracker.turn_partner
-            relabeled = tracker.fitter.fit(network_targets[sl][:, partner], betas=betas, options=tracker.seed_fit,
-                                        sigma_seed=None if network_sigma is None else network_sigma[sl][:, partner])
+            tracker.fitter.body._betas(betas), (len(own.trans), tracker.fitter.num_betas)))
+        starts = [(own.rot_local, own.trans, own.sigma), (turned, own.trans, own.sigma),
+                  (rest_rot, rest_trans, own.sigma)]
+        for order in maps:
+            relabeled = fit(order)
             starts.append((relabeled.rot_local, relabeled.trans, relabeled.sigma))
         for h, (rot, trans, sigma) in enumerate(starts):
             rows = np.arange(start, min(start + chunk, count)) + h * count
@@ -64,24 +68,75 @@ def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: 
         tracker.associate_batch(hypotheses.body, gates, all_points, hypotheses, rows_all)
         tracker.fit_assigned(all_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), tracker.refit)
         gates = tracker.body_gate(hypotheses.sigma)
-    score = (tracker.score(hypotheses) - np.clip(hypotheses.residual, 0, 1)).reshape(num_hypotheses, count)
+    score = seed_score(tracker, hypotheses).reshape(num_hypotheses, count)
     pick = np.argmax(score, axis=0) * count + np.arange(count)
     frames.copy_rows(hypotheses, idx, pick)
 
 
+# A seed's plausibility: a body fitted to a network that mislabeled a part explains the points
+# it was pulled onto as well as the right body explains them (tens of markers each way), but it
+# needs a pose the prior finds unlikely (a pelvis turned against the chest, legs crossed through
+# each other). The pose prior's energy (a squared Mahalanobis distance over the body's 63 pose
+# coordinates: about 63 for a typical pose) above ``PLAUSIBLE_POSE_ENERGY`` costs one explained
+# marker per ``POSE_ENERGY_PER_MARKER``. Measured on CMU 02_05 (31 frames, every 60th): the right
+# relabeling's body had 100-200 less energy than the network's own in most frames.
+PLAUSIBLE_POSE_ENERGY = 100.0
+POSE_ENERGY_PER_MARKER = 50.0
 
-def half_turn_partners(rest_landmarks: np.ndarray, num_markers: int) -> np.ndarray:
+
+def pose_energy(fitter, rot: np.ndarray) -> np.ndarray:
+    """(B,) the pose prior's energy of local rotations (B, J, 3, 3); zeros without a prior."""
+    prior = getattr(fitter, "prior", None)
+    if prior is None or not hasattr(prior, "energy"):
+        return np.zeros(len(rot))
+    from ..rotations import matrix_to_axis_angle
+
+    return np.asarray(prior.energy(prior.body_pose(matrix_to_axis_angle(rot))), dtype=np.float64)
+
+
+def implausibility(energy: np.ndarray) -> np.ndarray:
+    """A pose's energy above ``PLAUSIBLE_POSE_ENERGY`` in explained markers."""
+    return np.clip(np.asarray(energy) - PLAUSIBLE_POSE_ENERGY, 0, None) / POSE_ENERGY_PER_MARKER
+
+
+def seed_score(tracker, frames: Frames, idx=slice(None)) -> np.ndarray:
+    """The tracker's score (points explained less the pose's implausibility), less the residual
+    in metres (which breaks ties)."""
+    return tracker.score(frames, idx) - np.clip(frames.residual[idx], 0, 1)
+
+
+def half_turn_partners(rest_landmarks: np.ndarray, num_markers: int, members=None) -> np.ndarray:
     """(L,) for each landmark of a rest-pose body (Y up) the one nearest where a half turn about
     the vertical axis through the markers' centre takes it: markers among markers, joints among
-    joints (LFHD -> RBHD, CLAV -> C7, left_knee -> right_knee). A body seen from behind is this
-    relabeling of the body seen from the front."""
+    joints (LFHD -> RBHD, CLAV -> C7, left_knee -> right_knee), searched among ``members``
+    (default: all; the others keep their own index). A body seen from behind is this relabeling
+    of the body seen from the front."""
     rest = np.asarray(rest_landmarks, dtype=np.float64)
     centre = rest[:num_markers].mean(axis=0)
     turned = rest * np.array([-1.0, 1.0, -1.0]) + 2.0 * centre * np.array([1.0, 0.0, 1.0])
-    partner = np.empty(len(rest), dtype=np.int64)
+    return _nearest_partners(rest, turned, num_markers, members)
+
+
+def mirror_partners(rest_landmarks: np.ndarray, num_markers: int, members=None) -> np.ndarray:
+    """(L,) for each landmark of a rest-pose body (Y up, X lateral) the one nearest its mirror
+    image across the body's sagittal plane, among ``members`` as in ``half_turn_partners``
+    (LKNE -> RKNE, left_knee -> right_knee)."""
+    rest = np.asarray(rest_landmarks, dtype=np.float64)
+    centre_x = rest[:num_markers, 0].mean()
+    mirrored = rest * np.array([-1.0, 1.0, 1.0]) + np.array([2.0 * centre_x, 0.0, 0.0])
+    return _nearest_partners(rest, mirrored, num_markers, members)
+
+
+def _nearest_partners(rest: np.ndarray, moved: np.ndarray, num_markers: int, members) -> np.ndarray:
+    """Each member's partner: the member nearest where ``moved`` takes it. Not always one to one,
+    and meant so: the CMU set has markers without a partner (RBAC), whose turned image is nearest
+    another's (CLAV), and a network that turned the body puts both predictions there."""
+    partner = np.arange(len(rest))
+    members = np.ones(len(rest), dtype=bool) if members is None else np.asarray(members, dtype=bool)
     for group in (np.arange(num_markers), np.arange(num_markers, len(rest))):
+        group = group[members[group]]
         if len(group):
-            distance = np.linalg.norm(turned[group][:, None] - rest[group][None], axis=-1)
+            distance = np.linalg.norm(moved[group][:, None] - rest[group][None], axis=-1)
             partner[group] = group[np.argmin(distance, axis=1)]
     return partner
 
@@ -133,7 +188,7 @@ def seed_lanes(tracker, points: np.ndarray, usable: np.ndarray, fps: float, lane
     seed_frames(tracker, points[cand], net_targets, net_sigma, betas, frames, cand)
     seeds = []
     for c in candidates:
-        score = tracker.score(frames, c) - np.clip(frames.residual[c], 0, 1)  # score first, residual breaks ties
+        score = seed_score(tracker, frames, c)
         seeds.append(int(c[np.argmax(score)]))
     seeds = np.array(seeds)
     typical = max(1, int(np.median(frames.count(seeds))))
@@ -141,3 +196,46 @@ def seed_lanes(tracker, points: np.ndarray, usable: np.ndarray, fps: float, lane
     kept.copy_rows(frames, seeds)
     kept.state[seeds] = TRACK_SEED
     return kept, seeds, betas, typical
+
+
+# Relabelings of the network's landmarks that a seed tries besides its own labels, each a
+# mistake the network makes on a subject it was not trained on while the rest of the body is
+# right (the CMU set tells a new subject's left from right by asymmetry markers that labs place
+# differently; on CMU 02_05 the shipped network sees the lower body from behind while the upper
+# body faces it: LTHI on RTHI, LTOE on RANK, LFWT on RBWT). Each: (how the landmarks are moved:
+# "half_turn" about the vertical or "mirror" left/right, the body joints whose landmarks move; a
+# marker belongs to the joint that drives its skin most; None: every landmark).
+LOWER_BODY = ("pelvis", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
+              "left_foot", "right_foot")
+ARMS = ("left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+        "left_hand", "right_hand")
+RELABELINGS = {
+    "half_turn": ("half_turn", None),
+    "lower_half_turn": ("half_turn", LOWER_BODY),
+    "upper_half_turn": ("half_turn", "not lower"),
+    "legs_swapped": ("mirror", LOWER_BODY[1:]),
+    "feet_swapped": ("mirror", LOWER_BODY[5:]),
+    "arms_swapped": ("mirror", ARMS),
+}
+
+
+def landmark_joints(body, layout) -> np.ndarray:
+    """(L,) the body joint of each landmark: a marker's is the joint that drives its skin vertex
+    most, a joint landmark's its own."""
+    weights = np.asarray(body.weights)
+    markers = [int(np.argmax(weights[m.vertex])) for m in layout.markers]
+    return np.array(markers + [body.joint_index(name) for name in layout.joints], dtype=np.int64)
+
+
+def relabelings(body, layout, rest_landmarks: np.ndarray) -> dict[str, np.ndarray]:
+    """``RELABELINGS`` as index maps (L,): landmark i takes the network's prediction of map[i]."""
+    names = np.array(body.joint_names)[landmark_joints(body, layout)]
+    lower = np.isin(names, LOWER_BODY)
+    out = {}
+    for name, (kind, joints) in RELABELINGS.items():
+        members = None if joints is None else (~lower if joints == "not lower" else np.isin(names, joints))
+        partners = half_turn_partners if kind == "half_turn" else mirror_partners
+        partner = partners(rest_landmarks, layout.num_markers, members)
+        if (partner != np.arange(len(partner))).any():
+            out[name] = partner
+    return out

@@ -37,7 +37,7 @@ from .frames import (  # noqa: F401 - the states are part of this module's inter
     TRACK_BACKWARD, TRACK_FORWARD, TRACK_LABELS, TRACK_LOST, TRACK_REACQUIRED, TRACK_SEED, TRACK_STATES,
     TRACK_UNUSABLE, Frames,
 )
-from .seed import half_turn_partners, lane_bounds, seed_frames, seed_lanes
+from .seed import implausibility, lane_bounds, pose_energy, relabelings, seed_frames, seed_lanes
 
 
 @dataclass
@@ -144,8 +144,8 @@ class Tracker:
         self.track_fit = replace(fo, stage1_iterations=o.track_stage1, stage2_iterations=o.track_stage2)
         self.seed_fit = replace(fo, stage1_iterations=o.seed_stage1, stage2_iterations=o.seed_stage2)
         self.refit = replace(fo, stage1_iterations=o.refit_stage1, stage2_iterations=o.refit_stage2)
-        self.turn_partner = half_turn_partners(fitter.fl(np.zeros(fitter.num_betas)).reshape(-1, 3),
-                                               self.num_markers)
+        rest = fitter.fl(np.zeros(fitter.num_betas)).reshape(-1, 3)
+        self.relabelings = relabelings(fitter.fl.body, fitter.fl.layout, rest)
 
     # ------------------------------------------------------------------ pieces
     def targets_from(self, points: np.ndarray, assign: np.ndarray) -> np.ndarray:
@@ -189,6 +189,7 @@ class Tracker:
             marker_residual = fit.residuals[:, :self.num_markers]
             frames.marker_residual[rows] = np.where(assigned, marker_residual, np.nan)
             frames.residual[rows] = _median_assigned_residual(marker_residual, assigned)
+            frames.energy[rows] = pose_energy(self.fitter, fit.rot_local)
             frames.done[rows] = True
 
     def predict(self, observed_prev, observed_prev2, body_prev, body_prev2, offset):
@@ -214,7 +215,11 @@ class Tracker:
         return predicted, gates
 
     def score(self, frames: Frames, idx=slice(None)) -> np.ndarray:
-        return frames.score(self.options.explained_radius, idx)
+        """Points the fitted body explains, less its pose's implausibility in markers (see
+        ``seed.PLAUSIBLE_POSE_ENERGY``): a body that explains the points only by a pose no one
+        takes (legs crossed through each other, a pelvis turned against the chest) loses to one
+        that explains them as well with a plausible pose."""
+        return frames.score(self.options.explained_radius, idx) - implausibility(frames.energy[idx])
 
     def holds(self, frames: Frames, idx, typical: int) -> np.ndarray:
         """Tracking holds a frame that assigned most of the markers it could (the take's typical

@@ -1,0 +1,140 @@
+"""The blind solve on subjects the shipped layout and network were not made on: the subject
+calibration engages on a new subject (and says why when it cannot), and the seeds recover a
+network that labels part of the body the wrong way (a half turn of the lower body, swapped legs:
+what the shipped network does on CMU 02_05)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from noisetail_addon.core.body import load_body
+from noisetail_addon.core.evaluate_real import labeling_metrics, unlabeled_take
+from noisetail_addon.core.io import read_take
+from noisetail_addon.core.io.take import MarkerTake
+from noisetail_addon.core.layouts import Layout, LayoutLandmarks, LayoutMarker, load_layout
+from noisetail_addon.core.layouts.matching import match_markers
+from noisetail_addon.core.pipeline import SolveOptions, format_report, open_landmark_model, solve_take
+from noisetail_addon.core.track.seed import RELABELINGS, relabelings
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE_C3D = ROOT / "noisetail_addon" / "assets" / "examples" / "cmu_01_01_10s.c3d"
+SUBJECT_2 = ROOT.parent / "shared" / "data" / "c3d-subjects" / "cmu_02_05.c3d"
+
+
+@pytest.fixture(scope="module")
+def example():
+    take = read_take(EXAMPLE_C3D).subset(slice(300, 540))  # 2 s past the opening T-pose
+    body = load_body(None)
+    layout = load_layout("cmu41", body)
+    return take, body, layout, match_markers(layout, take)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return open_landmark_model()
+
+
+def _raw(take, truth, seed=0):
+    return unlabeled_take(take, truth, [np.zeros((0, 3))] * take.num_frames, np.random.default_rng(seed))
+
+
+class _RelabeledNetwork:
+    """The shipped model with its landmarks relabeled: a network that labels part of the body
+    the wrong way (its points right, their labels those of other markers)."""
+
+    def __init__(self, model, order):
+        self.model, self.order = model, order
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def predict(self, clouds, mask=None):
+        est = self.model.predict(clouds, mask)
+        o = self.order
+        return replace(est, positions=est.positions[:, o], sigma=est.sigma[:, o], confidence=est.confidence[:, o],
+                       assignment=None if est.assignment is None else est.assignment[:, o])
+
+
+def test_relabelings_move_only_their_part_of_the_body(example):
+    _, body, layout, _ = example
+    maps = relabelings(body, layout, LayoutLandmarks(body, layout)(np.zeros(body.num_betas)).reshape(-1, 3))
+    assert set(maps) == set(RELABELINGS)
+    names = layout.landmark_labels
+    pairs = lambda key: {names[i]: names[j] for i, j in enumerate(maps[key]) if i != j}  # noqa: E731
+    legs = pairs("legs_swapped")
+    assert legs["LKNE"] == "RKNE" and legs["RTOE"] == "LTOE" and legs["left_knee"] == "right_knee"
+    assert not {"LFWT", "CLAV", "LELB", "pelvis"} & set(legs)
+    lower = pairs("lower_half_turn")
+    assert lower["LTHI"] == "RTHI" and lower["LFWT"] == "RBWT" and lower["RBWT"] == "LFWT"
+    assert lower["LTOE"] == "RHEE" and lower["left_knee"] == "right_knee"
+    assert not {"CLAV", "LSHO", "LFHD", "left_elbow"} & set(lower)
+    upper = pairs("upper_half_turn")
+    assert upper["LFHD"] == "RBHD" and upper["STRN"] == "T10" and not {"LKNE", "LFWT", "pelvis"} & set(upper)
+    arms = pairs("arms_swapped")
+    assert arms["LELB"] == "RELB" and arms["left_wrist"] == "right_wrist" and not {"LKNE", "CLAV"} & set(arms)
+    for key in ("legs_swapped", "feet_swapped", "arms_swapped"):  # a mirror swaps pairs: it undoes itself
+        np.testing.assert_array_equal(maps[key][maps[key]], np.arange(len(names)))
+
+
+@pytest.mark.parametrize("mistake", ["lower_half_turn", "legs_swapped"])
+def test_the_seeds_recover_a_network_that_labels_the_legs_the_wrong_way(example, model, mistake):
+    take, body, layout, truth = example
+    maps = relabelings(body, layout, LayoutLandmarks(body, layout)(np.zeros(body.num_betas)).reshape(-1, 3))
+    raw, point_truth = _raw(take, truth)
+    result = solve_take(raw, _RelabeledNetwork(model, maps[mistake]), body, layout,
+                        options=SolveOptions(calibrate=False))
+    scores = labeling_metrics(result.point_labels, point_truth)
+    assert scores["f1"] > 0.97, scores
+
+
+def _moved_layout(body, layout, rng, low=0.02, high=0.04) -> Layout:
+    """Every marker worn 2-4 cm from its layout site: at a skin vertex of the same body part that
+    far away in the rest pose (a subject placed by another technician)."""
+    rest = body.forward(np.zeros(body.num_betas), vertex_ids="all").vertices[0]
+    part = np.argmax(np.asarray(body.weights), axis=1)
+    markers = []
+    for m in layout.markers:
+        distance = np.linalg.norm(rest - rest[m.vertex], axis=1)
+        ring = np.flatnonzero((distance > low) & (distance < high) & (part == part[m.vertex]))
+        vertex = int(rng.choice(ring)) if len(ring) else m.vertex
+        markers.append(LayoutMarker(m.label, vertex, m.distance_from_skin, m.offset))
+    return Layout(layout.name + "_moved", layout.body, markers, list(layout.joints), layout.description,
+                  layout.source_path, dict(layout.extra))
+
+
+def test_the_calibration_engages_on_a_subject_who_wears_the_markers_elsewhere(example, model):
+    """A synthetic subject: the example's motion (its labeled fit) wearing every marker 2-4 cm
+    from the shipped site. The blind solve calibrates on the frames it labeled confidently, says
+    which, and the calibrated placement is nearer the subject's than the shipped one."""
+    take, body, layout, _ = example
+    labeled = solve_take(take, None, body, layout, options=SolveOptions())
+    moved = _moved_layout(body, layout, np.random.default_rng(1))
+    markers = LayoutLandmarks(body, moved.with_joints([]))(labeled.betas, labeled.poses, labeled.trans)
+    subject = MarkerTake(points=markers, fps=take.fps, valid=np.ones(take.num_frames, bool),
+                         labels=moved.marker_labels, source_path="moved-subject", first_frame=0)
+    raw, point_truth = _raw(subject, markers)
+    result = solve_take(raw, model, body, layout, options=SolveOptions())
+    calibration = result.report["calibration"]
+    assert "skipped" not in calibration, calibration
+    assert result.report["mode"] == "tracked+calibrated"
+    assert calibration["frames"] >= 20 and calibration["frame_ranges_used"]
+    assert "subject calibration:" in format_report(result.report) and "frames" in format_report(result.report)
+    rest = lambda lay: LayoutLandmarks(body, lay.with_joints([]))(labeled.betas)[0]  # noqa: E731
+    before = np.linalg.norm(rest(layout) - rest(moved), axis=1)
+    after = np.linalg.norm(rest(result.calibrated_layout) - rest(moved), axis=1)
+    assert np.median(after) < 0.5 * np.median(before), (np.median(before), np.median(after))
+    assert labeling_metrics(result.point_labels, point_truth)["f1"] > 0.98
+
+
+def test_a_skipped_calibration_is_named_in_the_report(example, model):
+    take, body, layout, truth = example
+    raw, _ = _raw(take.subset(slice(0, 120)), truth[:120])
+    result = solve_take(raw, model, body, layout, options=SolveOptions(calibration_window_s=0.1))
+    assert result.report["mode"] == "tracked"
+    reason = result.report["calibration"]["skipped"]
+    assert "frames labeled confidently" in reason and "needed" in reason
+    assert "subject calibration SKIPPED: " + reason in format_report(result.report)
