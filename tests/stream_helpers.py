@@ -1,4 +1,5 @@
-"""Shared pieces of the stream tests: a stand-in tracker, a small synthetic take, packet mutation."""
+"""Shared pieces of the stream tests: a stand-in tracker, a small synthetic take, packet mutation,
+waiting for a condition."""
 
 from __future__ import annotations
 
@@ -7,6 +8,18 @@ from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
+
+
+def wait_for(check, timeout=20.0, step=0.01):
+    """Poll `check` until it holds (True at once on success) or `timeout` seconds pass (then its
+    last value). Generous timeouts: a busy machine is slow, and only a hang should ever use them
+    up; the tests assert what happened, never how long it took."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if check():
+            return True
+        time.sleep(step)
+    return check()
 
 
 @dataclass

@@ -26,6 +26,8 @@ from noisetail_addon.core.io.take import (SKIP_BAD_FRAME_NUMBER, SKIP_FRAME_GAP,
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SUITE = SHARED / "data" / "c3d-suite"
 CMU_01_01 = SHARED / "data" / "c3d" / "01_01.c3d"
+PLUG_IN_GAIT = "sample_00/Vicon Motion Systems/pyCGM2 lower limb CGM24 Walking01.c3d"
+TYPE_1_FILES = ("sample_28/dynamic.C3D", "sample_28/standing.C3D", "sample_28/type1.C3D")
 SUITE_FILES = sorted(str(path.relative_to(SUITE)) for path in SUITE.rglob("*")
                      if path.suffix.lower() == ".c3d") if SUITE.is_dir() else []
 
@@ -37,9 +39,17 @@ REFUSED = {
     "sample_00/Cometa Systems/EMG Data Cometa.c3d": "no 3D points, only analog data",
     "sample_30/emgwl.c3d": "no 3D points, only analog data",
     "sample_35/Mega Electronics Isokinetic EMG Angle Torque Sample File.c3d": "no 3D points, only analog data",
-    # Its readme: "does not contain any valid 3D data points". Every residual word is 65535.0,
-    # which the guide reads as the signed 16-bit integer -1: missing (ezc3d shows (0, 0, 0)).
-    "sample_07/16bitanalog.c3d": "no usable frame",
+    # Readable, but it holds no 3D measurement: its readme says it "does not contain any valid
+    # 3D data points", every coordinate of its 27 points in its 237 frames is 0.0 and every
+    # residual word is 65535.0. The guide: word 4 of a float file is "a floating-point value
+    # that must be converted to a signed integer and then interpreted as two bytes", and the
+    # high byte's top bit is the sign ("setting the 8th bit produces a negative signed
+    # integer", i.e. an invalid point; the camera mask has seven bits). 0xFFFF is -1: every
+    # point is invalid. ezc3d 1.7.2 reads the word as +65535 and reports 27 points present
+    # at (0, 0, 0), residual 25.5, all cameras: 27 markers at the origin that were never
+    # measured, which a solve would take for a subject. So it is refused by name (as the
+    # analog-only files are) rather than read; see test_16bitanalog_holds_no_measured_point.
+    "sample_07/16bitanalog.c3d": "none of the 27 points is measured in any of the 237 frames",
     # SIMI: every residual is -1 (its readme: "most C3D applications will report that these
     # files do not contain any valid data points"); ignore_residuals=True reads them.
     "sample_16/basketball.c3d": "ignore_residuals=True",
@@ -81,7 +91,8 @@ EZC3D_MISREADS = {
     # frame's second point) and with analog samples as its twelfth point.
     "sample_27/kyowadengyo.c3d": "points",
     # BTS: no ANALOG:RATE; ANALOG:USED 6 and header word 3 say 6 analog words per frame (one
-    # sample), which fill the data section exactly. ezc3d assumes no analog data and drifts.
+    # sample), which fill the data section exactly. ezc3d assumes no analog data and drifts
+    # (test_type1_points_are_ours_and_ezc3d_reads_analog_samples_as_points pins who is right).
     "sample_28/dynamic.C3D": "analog words",
     "sample_28/standing.C3D": "analog words",
     "sample_28/type1.C3D": "analog words",
@@ -212,18 +223,14 @@ def check_ezc3d_misread(name: str, take: MarkerTake, ours: np.ndarray, reference
 
 def test_suite_specific_files():
     suite = require_suite()
-    # Vicon Nexus + Plug-in Gait: 171 POINT entries, 71 of them model outputs; Vicon writes
-    # the segment-axis outputs it could not compute as NaN, which are missing points (they
-    # used to make every frame 'non_finite').
-    take, texts = read_with_warnings(suite / "sample_00/Vicon Motion Systems/pyCGM2 lower limb CGM24 Walking01.c3d")
-    assert take.num_points == 100 and take.valid.all()
-    assert {group: len(labels) for group, labels in take.non_markers.items()} == {
-        "ANGLES": 24, "FORCES": 14, "MOMENTS": 13, "POWERS": 12, "MODELED_MARKERS": 8}
+    # Vicon Nexus + Plug-in Gait (pyCGM2): 171 POINT entries, 28 of them markers (see
+    # test_plug_in_gait_model_outputs_are_not_markers); Vicon writes the segment-axis outputs
+    # it could not compute as NaN, which are missing points (they used to make every frame
+    # 'non_finite').
+    take, texts = read_with_warnings(suite / PLUG_IN_GAIT)
+    assert take.num_points == 28 and take.valid.all()
     assert "LHipAngles" in take.non_markers["ANGLES"] and "LASI" in take.labels
-    assert not set(take.labels) & {label for labels in take.non_markers.values() for label in labels}
     assert any("model outputs" in text for text in texts)
-    assert quiet_read(suite / "sample_00/Vicon Motion Systems/pyCGM2 lower limb CGM24 Walking01.c3d",
-                      keep_non_markers=True).num_points == 171
 
     # 'mete': a truncated 'meters'.
     take, texts = read_with_warnings(suite / "sample_15/FP1.C3D")
@@ -262,6 +269,145 @@ def test_suite_specific_files():
     take, texts = read_with_warnings(suite / "sample_13/Dance.c3d")
     assert take.num_frames == 499 and take.skipped == {}
     assert any("POINT:FRAMES says 500" in text for text in texts)
+
+
+# ------------------------------------------------- what was measured, and who reads it right
+
+
+def test_plug_in_gait_model_outputs_are_not_markers():
+    """The take holds the 28 measured markers of the Plug-in Gait (pyCGM2) file: the 71 entries
+    its POINT groups list (angles, forces, moments, powers, modeled markers) and the 72 segment
+    frames no group lists (18 segments x origin / anterior / lateral / proximal) are left out,
+    named in ``non_markers``; ``keep_non_markers=True`` still reads all 171."""
+    suite = require_suite()
+    take = quiet_read(suite / PLUG_IN_GAIT)
+    every = quiet_read(suite / PLUG_IN_GAIT, keep_non_markers=True)
+    assert every.num_points == 171 and take.num_points == 28
+    assert {group: len(labels) for group, labels in take.non_markers.items()} == {
+        "ANGLES": 24, "FORCES": 14, "MOMENTS": 13, "POWERS": 12, "MODELED_MARKERS": 8, "SEGMENT_FRAMES": 72}
+    segments = ["PEL", "LFE", "LTI", "LFO", "LTO", "RFE", "RTI", "RFO", "RTO"]
+    segments += [f"{name}_CGM_2.4" for name in ("PELVIS", "LFEMUR", "LTIBIA", "LFOOT", "LTOES",
+                                                "RFEMUR", "RTIBIA", "RFOOT", "RTOES")]
+    assert sorted(take.non_markers["SEGMENT_FRAMES"]) == sorted(f"{s}{r}" for s in segments for r in "OALP")
+    outputs = {label for labels in take.non_markers.values() for label in labels}
+    assert not set(take.labels) & outputs and set(take.labels) | outputs == set(every.labels)
+    assert {"LASI", "RASI", "LPSI", "RPSI", "LKNE", "RKNE", "LHEE", "RTOE", "LTHAP", "RTIAD"} <= set(take.labels)
+    kept = [every.labels.index(label) for label in take.labels]
+    np.testing.assert_array_equal(take.points, every.points[:, kept])  # the markers themselves unchanged
+    # Why these are no markers: every frame's anterior, lateral and proximal points sit on three
+    # mutually orthogonal axes of one length from the origin: a drawn frame, not a measurement.
+    # The file stores float32 millimetres (coordinates up to ~2 m: steps of ~1e-4 mm) and the
+    # axes are 54-413 mm long, so length ratios and cosines hold to ~1e-6; 1e-4 leaves room.
+    drawn = 0
+    for segment in segments:
+        origin = every.points[:, every.labels.index(segment + "O")]
+        axes = np.stack([every.points[:, every.labels.index(segment + role)] - origin for role in "ALP"], axis=1)
+        present = np.isfinite(axes).all(axis=(1, 2))
+        if not present.any():  # pyCGM2 could not compute the toes' CGM 2.4 frames: NaN throughout
+            continue
+        lengths = np.linalg.norm(axes[present], axis=-1)
+        units = axes[present] / lengths[..., None]
+        assert np.abs(lengths / lengths[:, :1] - 1).max() < 1e-4, segment
+        cosines = np.einsum("fik,fjk->fij", units, units) - np.eye(3)
+        assert np.abs(cosines).max() < 1e-4, segment
+        drawn += 1
+    assert drawn >= 16
+    # Real markers are not: LASI and LKNE, 0.49 m apart, move against each other by centimetres.
+    apart = np.linalg.norm(take.points[:, take.labels.index("LASI")] - take.points[:, take.labels.index("LKNE")],
+                           axis=-1)
+    assert np.nanstd(apart) > 0.005
+
+
+def test_segment_frames_need_all_four_names(tmp_path, cmu_take):
+    """Only a complete set (origin and three axes of one segment name, one subject) is a
+    segment frame; a marker that merely ends in O/A/L/P, or an incomplete set, stays a marker."""
+    points = cmu_take.points[:60, :12]
+    labels = ["Sub:HEDO", "Sub:HEDA", "Sub:HEDL", "Sub:HEDP",   # a complete Plug-in Gait segment
+              "o_Trunk", "x_Trunk", "y_Trunk", "z_Trunk",       # BodyBuilder axis points
+              "Sub:LFEO", "Sub:LFEA", "Sub:LFEL",               # no LFEP: not a frame
+              "Other:HEDP"]                                     # another subject's: not part of Sub's set
+    path = tmp_path / "frames.c3d"
+    write_c3d(path, MarkerTake(points=points, fps=120.0, labels=labels), units="mm", up_axis="z")
+    take = quiet_read(path)
+    assert take.non_markers == {"SEGMENT_FRAMES": labels[:8]}
+    assert take.raw_labels == labels[8:]
+    np.testing.assert_allclose(take.points, points[:, 8:], atol=1e-6)
+    assert quiet_read(path, keep_non_markers=True).raw_labels == labels
+
+
+def test_16bitanalog_holds_no_measured_point():
+    """The file is well formed (237 frames of 27 float points + 40 analog channels x 10 samples
+    fill its data section exactly) but its points are placeholders: (0, 0, 0) with the residual
+    word 65535.0 (0xFFFF, negative as the guide reads it) everywhere. ezc3d reports them as 27
+    present points at the origin; we refuse the file naming the field (see REFUSED)."""
+    suite = require_suite()
+    path = suite / "sample_07/16bitanalog.c3d"
+    data = path.read_bytes()
+    frames, points, analog_words = 237, 27, 400
+    stride = 4 * (4 * points + analog_words)
+    assert len(data) - data_start(data) == frames * stride
+    values = np.frombuffer(data, dtype="<f4", offset=data_start(data), count=frames * stride // 4)
+    stored = values.reshape(frames, -1)[:, :4 * points].reshape(frames, points, 4)
+    assert (stored[..., :3] == 0).all() and (stored[..., 3] == 0xFFFF).all()
+    with pytest.raises(TakeReadError, match="none of the 27 points is measured") as error:
+        quiet_read(path)
+    assert error.value.field == "point residuals" and "40 channels" in str(error.value)
+    with pytest.raises(TakeReadError, match="no usable frame"):  # (0, 0, 0) stays a placeholder
+        quiet_read(path, ignore_residuals=True)
+    ezc3d = pytest.importorskip("ezc3d", reason="ezc3d not installed: cross-check skipped")
+    assert (ezc3d.c3d(str(path))["data"]["points"][:3] == 0).all()
+
+
+# The heights (m, above the floor) of a standing adult's markers by anatomical name: pelvis
+# (ASIS, sacrum) at about 0.53 of stature, knee 0.28, malleoli under 0.1, metatarsal heads on
+# the floor; the ranges allow statures of 1.5-2.0 m and marker offsets.
+STANDING_HEIGHTS_M = {("asi", "sacr"): (0.75, 1.1), ("kne",): (0.3, 0.6), ("mall", "ank"): (0.03, 0.15),
+                      ("met",): (0.0, 0.07)}
+
+
+@pytest.mark.parametrize("name", TYPE_1_FILES)
+def test_type1_points_are_ours_and_ezc3d_reads_analog_samples_as_points(name):
+    """On BTS's TYPE-1 files our points differ from ezc3d's by more than the unit (a median
+    ratio of 0.0012-0.0014 between our metres and its millimetres) from the second frame on.
+    Not a scale: POINT:SCALE is -1 (float data, whose coordinates the guide says are stored
+    already scaled; the magnitude only scales residuals). It is the frame stride. Each frame
+    holds 4 x POINT:USED floats of points and then header word 3's 6 analog words (ANALOG:USED
+    6, one sample per frame: the file has no ANALOG:RATE), and those 6-word frames fill the data
+    section exactly. ezc3d 1.7.2 takes the missing ANALOG:RATE as no analog data and reads
+    frames of points only, so its frame k starts 24 k bytes early and holds analog samples and
+    the previous frame's tail as points. Ours, in metres with Y up, stand where a standing
+    person's markers stand; ezc3d's put half of the ASIS samples at 0."""
+    suite = require_suite()
+    path = suite / name
+    data = path.read_bytes()
+    points, analog_words = struct.unpack_from("<2H", data, 2)
+    first, last = struct.unpack_from("<2H", data, 6)
+    frames = last - first + 1
+    assert analog_words == 6 and struct.unpack_from("<f", data, 12)[0] < 0  # float data
+    available = len(data) - data_start(data)
+    assert 0 <= available - frames * 4 * (4 * points + analog_words) < BLOCK_BYTES
+    take = quiet_read(path)
+    assert take.num_frames == frames and take.source_vertical == "+Y" and take.source_units == "mm"
+    names = [label.lower().replace(" ", "") for label in take.labels]
+    for parts, (low, high) in STANDING_HEIGHTS_M.items():
+        columns = [i for i, label in enumerate(names) if any(part in label for part in parts)]
+        heights = np.nanmedian(take.points[:, columns, 1], axis=0)
+        assert columns and np.all((low < heights[np.isfinite(heights)]) & (heights[np.isfinite(heights)] < high)), \
+            (parts, heights)
+    ezc3d = pytest.importorskip("ezc3d", reason="ezc3d not installed: cross-check skipped")
+    reference = ezc3d.c3d(str(path))["data"]["points"][:3].transpose(2, 1, 0)
+    raw = np.frombuffer(data, dtype="<f4", offset=data_start(data), count=frames * points * 4)
+    points_only = raw.reshape(frames, points, 4)[..., :3].astype(np.float64)
+    shown = np.isfinite(reference[..., 0])
+    np.testing.assert_array_equal(reference[shown], points_only[shown])  # ezc3d's stride: points only
+    ours = c3d_file_coordinates(take)
+    both = np.isfinite(ours[0, :, 0]) & shown[0]
+    np.testing.assert_array_equal(ours[0, both], reference[0, both])  # the first frame agrees
+    asis = [i for i, label in enumerate(names) if "asi" in label]
+    asis_heights = reference[1:, asis, 1][np.isfinite(reference[1:, asis, 1])]
+    assert np.mean(np.abs(asis_heights) <= 1.0) > 0.5  # ezc3d: most ASIS samples within 1 mm of the floor
+    ratio = np.nanmedian(np.linalg.norm(take.points, axis=-1)) / np.nanmedian(np.linalg.norm(reference, axis=-1))
+    assert 0.0011 < ratio < 0.0015  # the "factor beyond the unit" the reader was reported for
 
 
 # -------------------------------------------------------------- damaged files from real takes

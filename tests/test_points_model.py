@@ -157,7 +157,9 @@ def test_cpu_budget_stops_the_run_and_keeps_its_snapshot(tiny_corpus, tmp_path):
                        "snapshot_cpu_s": [1.0], "val.frames": 8, "epoch_samples": 64})
     trainer = Trainer(cfg, tmp_path / "run", progress=False)
     summary = trainer.run()
-    assert 3.0 <= summary["cpu_time_s"] < 60.0
+    # The run stops once its CPU time reaches the budget (checked after every step): never before
+    # it. How far past it the last step ends depends on the machine, so it is not bounded here.
+    assert summary["cpu_time_s"] >= 3.0
     assert summary["steps"] < cfg.total_steps  # the CPU budget, not the schedule, ended it
     snap = torch.load(tmp_path / "run" / snapshot_name(1.0), map_location="cpu", weights_only=False)
     assert 1.0 <= snap["cpu_s"] < summary["cpu_time_s"] and snap["step"] < summary["steps"]

@@ -6,6 +6,7 @@ import socket
 import numpy as np
 import pytest
 
+from precision import SAME_ROTATION_DEG
 from noisetail_addon.cli import main
 from noisetail_addon.core.io import read_take
 from noisetail_addon.core.sensors import SensorCalibration, SensorDataError, load_markers, open_capture
@@ -127,7 +128,10 @@ def test_calibrate_report_without_truth_or_floor(capture, tmp_path):
     report = json.loads(report_path.read_text())
     errors = report["errors_vs_truth"]
     assert errors["frame"] == "reference sensor" and errors["gravity_tilt_deg"] is None
-    assert errors["sensors"]["sensor0"]["rotation_deg"] < 1e-6 and errors["sensors"]["sensor0"]["translation_mm"] < 1e-6
+    # sensor0 is the reference: exact up to the arccos's resolution (precision.py); its position
+    # (metres, ~2 m: rounding ~1e-12 mm) is exact to far below 1e-6 mm.
+    assert errors["sensors"]["sensor0"]["rotation_deg"] < SAME_ROTATION_DEG
+    assert errors["sensors"]["sensor0"]["translation_mm"] < 1e-6
     assert errors["sensors"]["sensor1"]["rotation_deg"] < 0.2 and errors["sensors"]["sensor1"]["translation_mm"] < 10.0
     assert errors["wand_marker"]["error_mm"]["median"] < 15.0
 

@@ -4,6 +4,7 @@ calibration errors with and without a Γ, the calibration report."""
 import numpy as np
 import pytest
 
+from precision import SAME_ROTATION_DEG
 from noisetail_addon.core.sensors import Intrinsics, RigidTransform, SensorCalibration, SensorDataError
 from noisetail_addon.core.sensors.evaluate import (calibration_errors, calibration_report, displacement_stats,
                                                    noise_statistics, point_truth_labels)
@@ -77,15 +78,20 @@ def test_calibration_errors_in_the_world_and_relative_to_the_reference():
     matrices = np.stack([t.matrix for t in truth])
     with_gamma = SensorCalibration(["a", "b"], [intr, intr], [truth[0], nudge @ truth[1]], gravity={"source": "gamma"})
     err = calibration_errors(with_gamma, matrices)
-    assert err["frame"] == "world" and err["sensors"]["a"]["rotation_deg"] < 1e-6
+    # Sensor a is exact: its error is zero up to the arccos's resolution (rotation_angle_deg of
+    # a rotation and itself reads 1.7e-6 degrees from 2 ulps in the trace; see precision.py).
+    # Positions in metres are ~2 m: a few ulps are 1e-12 mm, so 1e-6 mm holds anywhere.
+    assert err["frame"] == "world" and err["sensors"]["a"]["rotation_deg"] < SAME_ROTATION_DEG
+    assert err["sensors"]["a"]["translation_mm"] < 1e-6
     assert err["sensors"]["b"]["rotation_deg"] == pytest.approx(np.degrees(0.002), rel=1e-3)
-    assert err["gravity_tilt_deg"] < 1e-6
+    assert err["gravity_tilt_deg"] < SAME_ROTATION_DEG  # an arccos of a dot of unit vectors, too
     # Without a Γ the calibration's world is sensor a's camera: the truth is moved there.
     ref = truth[0].inverse()
     without = SensorCalibration(["a", "b"], [intr, intr], [RigidTransform.identity(), ref @ truth[1]])
     err = calibration_errors(without, matrices)
     assert err["frame"] == "reference sensor" and err["gravity_tilt_deg"] is None
-    assert err["sensors"]["b"]["rotation_deg"] < 1e-6 and err["sensors"]["b"]["translation_mm"] < 1e-6
+    assert err["sensors"]["b"]["rotation_deg"] < SAME_ROTATION_DEG and err["sensors"]["b"]["translation_mm"] < 1e-6
+    assert err["pairs"]["a-b"]["rotation_deg"] < SAME_ROTATION_DEG  # gauge-free: exact as well
     with pytest.raises(SensorDataError):
         calibration_errors(without, matrices[:1])
 

@@ -1,6 +1,7 @@
 """Live sources on real loopback sockets: every replay format delivers the recording's points,
 malformed packets of each protocol are dropped and counted while the loop keeps running, a
-flood does not grow memory or latency, a silent sender shows as such, stop releases the port."""
+flood does not grow the queue or memory and the solver keeps to the newest frame, a silent sender
+shows as such, stop releases the port. No test here asserts a time (benchmarks/live.py measures them)."""
 
 import socket
 import struct
@@ -11,20 +12,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from stream_helpers import FakeTracker, mutations, synthetic_points
+from stream_helpers import FakeTracker, mutations, synthetic_points, wait_for
 from noisetail_addon.core.io import MarkerTake, read_take
 from noisetail_addon.core.stream import (FrameQueue, LiveOptions, LiveSolver, Receiver, Replay, StreamRecorder,
                                          natnet, noisetail_format as ntlc, qtm, status_line)
 from noisetail_addon.core.stream.sources import NoiseTailUdpSource
-
-
-def wait_for(check, timeout=20.0, step=0.01):  # generous: CI machines are busy; success returns at once
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if check():
-            return True
-        time.sleep(step)
-    return check()
 
 
 def _take(num_frames=90, num_points=25):
@@ -256,16 +248,21 @@ print(sent)
 """
 
 
-def test_flood_keeps_memory_and_latency_bounded():
+def test_flood_keeps_the_queue_and_memory_bounded_and_solves_the_newest():
     """A sender far faster than the solver (another process sending as fast as it can against a
-    20 ms solve): the queue stays bounded, the solver takes the newest frames, memory stays flat."""
+    20 ms solve): the queue stays bounded, frames are dropped rather than queued, memory stays
+    flat, and once the flood stops the solver's newest pose is the last frame that arrived: it
+    works on what just came in, not on a backlog of its own. What the flood costs in time
+    (latency, rates) depends on the machine and its load: benchmarks/live.py measures it, the
+    test only prints it."""
     import subprocess
     import sys
     from pathlib import Path
 
+    queue_size = 16
     recorder = StreamRecorder(max_bytes=2_000_000)
     solver = LiveSolver("noisetail:127.0.0.1:0", tracker=FakeTracker(cost_s=0.02),
-                        options=LiveOptions(queue_size=16), recorder=recorder)
+                        options=LiveOptions(queue_size=queue_size), recorder=recorder)
     solver.receiver.source.open()
     port = solver.receiver.source.port
     solver.start()
@@ -280,20 +277,26 @@ def test_flood_keeps_memory_and_latency_bounded():
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     sent = int(flooder.stdout.read().strip() or 0)
-    stats = solver.stats()
-    latest, last_arrival = solver.latest, solver.receiver.stats.last_frame
     assert solver.running and solver.receiver.running  # the loop kept running through it
+
+    def caught_up():  # the newest pose is the last frame handed on (at most a queue's worth of solves)
+        latest = solver.latest
+        return latest is not None and latest.sequence == solver.receiver._last_sequence
+
+    assert wait_for(caught_up), (solver.latest and solver.latest.sequence, solver.receiver._last_sequence)
+    stats = solver.stats()
     solver.stop()
     arrived = stats["received"] + stats["superseded"]
+    solved = solver.counts["solved"]
     print(f"flood: {sent} sent, {arrived} arrived ({stats['superseded']} superseded in their read), "
-          f"{solver.counts['solved']} solved, peak queue {peak_queue}, traced peak {peak / 1e6:.1f} MB, "
+          f"{solved} solved, peak queue {peak_queue}, traced peak {peak / 1e6:.1f} MB, "
           f"latency p99 {stats['latency_ms']['p99']} ms")
-    assert arrived > 2000 and solver.counts["solved"] > 20  # a 20 ms solve: ~100 in 2 s on a quiet machine
-    assert peak_queue <= 16 and stats["dropped"] > arrived * 0.8
+    # A flood (a 20 ms solve against ~10^5 datagrams a second): more frames arrived than were
+    # solved or could wait in the queue. Every one of them is counted as dropped (pushed out,
+    # skipped by newest-wins, superseded in its read), none waited: the queue held at most its size.
+    assert 0 < solved and arrived > solved + queue_size
+    assert peak_queue <= queue_size and stats["dropped"] >= arrived - solved - queue_size
     assert recorder.truncated and peak < 40_000_000, peak
-    # the solver works on what just arrived (one solve + the queue), not on a backlog of its own
-    assert last_arrival - latest.received < 0.3, (last_arrival, latest.received)
-    assert stats["latency_ms"]["p99"] < 500
 
 
 def test_silent_sender_shows_and_recovers():

@@ -51,10 +51,15 @@ How the reader follows the C3D User Guide (c3d.org) where files disagree with th
   extent while Y_SCREEN's axis has neither. Where the metadata is silent the vertical comes
   from the same evidence (default +Z), with a warning. Any signed axis is turned to +Z (or
   +Y) by a proper rotation before the usual conversion to core; ``source_vertical`` records it.
-- Non-marker entries. Model outputs stored as POINT entries (those listed by POINT:ANGLES,
-  FORCES, MOMENTS, POWERS, SCALARS, REACTIONS, MODELED_MARKERS and whatever POINT:TYPE_GROUPS
-  names) are not marker positions: they are left out of the take (``keep_non_markers=True``
-  keeps them) and listed in ``MarkerTake.non_markers``; they never invalidate a frame.
+- Non-marker entries. A take holds what was measured. Model outputs stored as POINT entries
+  are not marker positions: those listed by POINT:ANGLES, FORCES, MOMENTS, POWERS, SCALARS,
+  REACTIONS, MODELED_MARKERS and whatever POINT:TYPE_GROUPS names, and the segment frames no
+  group lists (Plug-in Gait's PELO/PELA/PELL/PELP ...: ``SEGMENT_FRAME_SPELLINGS``). They are
+  left out of the take and listed in ``MarkerTake.non_markers`` by group
+  (``keep_non_markers=True`` reads them as points); they never invalidate a frame.
+- A file none of whose points is measured (every residual word negative, every coordinate
+  0: the suite's 16bitanalog.c3d, "does not contain any valid 3D data points") is refused by
+  name, like a file of analog data only: there is nothing to solve.
 
 What we read: points, POINT:LABELS (+LABELS2, ...), the settings above, the first frame
 (TRIAL:ACTUAL_START_FIELD, else the header's). The data section is read in chunks straight
@@ -115,6 +120,22 @@ FLOAT_FORMAT_SCALE = -1.0  # negative: float data; magnitude scales residuals (o
 NON_MARKER_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS",
                      "MODELED_MARKERS", "MODELLED_MARKERS", "VIRTUAL_MARKERS")
 MARKER_GROUPS = ("MARKERS", "LABELS")
+
+# Segment frames: a model's output of one segment's pose as four virtual points, its origin
+# and one point along each of three axes. No POINT group lists them (Vicon writes none), so
+# they are known by their names, and only as a complete set of four for one segment name:
+# - Vicon Plug-in Gait / BodyBuilder "bones": <segment>O, A, L, P (Origin, Anterior, Lateral,
+#   Proximal; PELO, PELA, PELL, PELP, LFEO, ..., and pyCGM2's PELVIS_CGM_2.4O ...), as
+#   Vicon lists them (docs.vicon.com/display/Nexus215/Plug-in+Gait+bones);
+# - BodyBuilder axis points spelled out: o_, x_, y_, z_<segment> (sample_11's trunk model)
+#   and ORIGIN, AXISX, AXISY, AXISZ<segment> (sample_33's Oxford Foot Model).
+# Each spelling: (role affixes, the affixes are suffixes, shortest segment name).
+SEGMENT_FRAME_GROUP = "SEGMENT_FRAMES"
+SEGMENT_FRAME_SPELLINGS = (
+    (("O", "A", "L", "P"), True, 3),   # Vicon's segment codes are three letters (PEL, LFE, HED)
+    (("o_", "x_", "y_", "z_"), False, 1),
+    (("ORIGIN", "AXISX", "AXISY", "AXISZ"), False, 1),
+)
 
 # Units spelled out, for truncated POINT:UNITS fields ('mete' in a 4-character field).
 UNIT_WORDS = {"millimeters": "mm", "millimetres": "mm", "centimeters": "cm", "centimetres": "cm",
@@ -685,7 +706,33 @@ def _non_marker_groups(parameters: dict[str, _Parameter], labels: list[str] | No
                     indices.append(index)
         if indices:
             out[group] = sorted(indices)
+    frames = _segment_frame_points(labels, taken)
+    if frames:
+        out[SEGMENT_FRAME_GROUP] = frames
     return out
+
+
+def _segment_frame_points(labels: list[str], taken: set[int]) -> list[int]:
+    """Indices of the POINT entries (not in `taken`) that form complete segment frames
+    (``SEGMENT_FRAME_SPELLINGS``): all four role names of one segment, per subject prefix."""
+    index_of: dict[tuple[str, str], int] = {}
+    for index, label in enumerate(labels):
+        label = label.strip()
+        if label and index not in taken:
+            prefix = label.rsplit(":", 1)[0] if ":" in label else ""
+            index_of.setdefault((prefix, strip_subject_prefix(label)), index)
+    found: set[int] = set()
+    for affixes, suffix, shortest in SEGMENT_FRAME_SPELLINGS:
+        first = affixes[0]
+        for prefix, name in list(index_of):
+            matches = name.endswith(first) if suffix else name.startswith(first)
+            segment = (name[:-len(first)] if suffix else name[len(first):]) if matches else ""
+            if len(segment) < shortest:
+                continue
+            members = [(prefix, segment + affix if suffix else affix + segment) for affix in affixes]
+            if all(member in index_of for member in members):
+                found.update(index_of[member] for member in members)
+    return sorted(found)
 
 
 # ------------------------------------------------------------------ units and up axis
@@ -972,6 +1019,7 @@ def _read_points(handle, layout: _Layout, path, *, units, up_axis, keep_non_mark
                                             num_points, layout.word_bytes, layout.number_format, layout.scale)
                              for f in picks])[:, markers]
     sample_present = _present(sample, layout.word_bytes, ignore_residuals)
+    declared = _Declared(b"", layout.number_format, parameters)
     if not sample_present.any() and not ignore_residuals:
         # Nothing present in the sample: is every point of the file flagged missing although
         # coordinates are stored (SIMI)? Then say how to read them, rather than "no usable frame".
@@ -987,9 +1035,14 @@ def _read_points(handle, layout: _Layout, path, *, units, up_axis, keep_non_mark
             raise TakeReadError(path, f"every point of all {frames} frames is flagged missing (residual word < 0) "
                                 "although coordinates are stored; pass ignore_residuals=True to read them anyway",
                                 field="point residuals")
+        if not any_present:  # nothing flagged present, nothing but placeholders stored
+            analog = declared.count("ANALOG:USED")
+            holds = f"; the file holds analog data only ({analog} channels)" if analog else ""
+            raise TakeReadError(path, f"none of the {markers.size} points is measured in any of the {frames} frames: "
+                                "no point is flagged valid with coordinates (residual words negative, coordinates "
+                                "the (0, 0, 0) placeholder or NaN)" + holds, field="point residuals")
     marker_labels = None if raw_labels is None else [strip_subject_prefix(raw_labels[i]) for i in markers]
     marker_raw = None if raw_labels is None else [raw_labels[i] for i in markers]
-    declared = _Declared(b"", layout.number_format, parameters)
     evidence = _subject_evidence(sample, sample_present, marker_labels, marker_raw)
     source_units, units_field = _choose_units(declared, evidence, units, path, notes)
     vertical, up_field = _choose_vertical(declared, evidence, up_axis, path, notes)
