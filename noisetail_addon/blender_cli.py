@@ -75,7 +75,37 @@ def build_parser() -> argparse.ArgumentParser:
     preview.add_argument("-o", "--output", required=True, help="output PNG")
     preview.add_argument("--frame", type=int, default=None, help="scene frame (default: the current one)")
     preview.add_argument("--size", default="960x720", help="WIDTHxHEIGHT in pixels")
+    retarget = commands.add_parser("retarget", help="bake a solve onto your own rig (every take of a .blend)")
+    retarget.add_argument("result", help="the solve: its .blend or its result .npz")
+    retarget.add_argument("--target", required=True, help="the rig: .blend, .fbx or .bvh")
+    retarget.add_argument("--preset", default=None,
+                          help="bone mapping: a shipped preset (rigify, rigify_metarig, mixamo, unreal, smpl) "
+                               "or a JSON file (default: found from the rig's bone names)")
+    retarget.add_argument("--rig", default=None, help="which armature of the target file (default: the one that maps)")
+    retarget.add_argument("--target-scale", type=float, default=1.0,
+                          help="scale the imported rig (e.g. 0.01 for a BVH in centimetres)")
+    retarget.add_argument("--no-contacts", action="store_true", help="do not hold planted feet")
+    retarget.add_argument("--preview", default=None, help="also a PNG: the solve beside the rig at three frames")
+    retarget.add_argument("-o", "--output", required=True, help="output .blend (the solve and the animated rig)")
     return parser
+
+
+def _retarget(args) -> int:
+    from .blender.retarget import retarget_files
+    from .core.retarget import MappingError, RigError
+
+    try:
+        summary = retarget_files(args.result, args.target, args.output, preset=args.preset, rig_name=args.rig,
+                                 target_scale=args.target_scale, contacts=not args.no_contacts,
+                                 preview=args.preview)
+    except (MappingError, RigError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    for row in summary["takes"]:
+        print(f"ok      {row['take']} -> {summary['rig']} ({summary['preset']}): action '{row['action']}', "
+              f"{row['frames']} frames, {row['contact_frames']} contact frames")
+    print(f"wrote {summary['out']}" + (f" and {args.preview}" if args.preview else "") + f" in {summary['seconds']:.1f} s")
+    return 0
 
 
 def _progress_printer(name: str, quiet: bool):
@@ -201,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.command == "preview":
         return _preview(args)
+    if args.command == "retarget":
+        return _retarget(args)
     if args.command == "solve":
         row = solve_one(Path(args.take), Path(args.blend), args, Path(args.npz) if args.npz else None)
         _print_row(row)

@@ -4,7 +4,7 @@ Submodules are imported when Blender registers the add-on, so that the bpy-free 
 (``convert``, ``motion``, ``solve_job``, ``amass``) import without bpy.
 """
 
-_MODULE_NAMES = ("preferences", "props", "handlers", "operators", "panels", "live_ui", "menus", "cli_command")
+_MODULE_NAMES = ("preferences", "props", "handlers", "operators", "panels", "retarget", "live_ui", "menus", "cli_command")
 
 
 def _modules():

@@ -107,14 +107,24 @@ def bake_motion(arm_obj, motion, joint_names, rest_rotations: np.ndarray, start_
     frames = (motion.frames[solved] + start_frame).astype(np.float64)
     quats = bone_pose_quaternions(motion.poses[solved], rest_rotations)        # (F, J, 4)
     locations = root_bone_locations(motion.trans[solved], rest_rotations[0])     # (F, 3)
-    channels = ActionChannels(arm_obj, name or f"{arm_obj.name} motion")
-    for j, bone in enumerate(joint_names):
+    return bake_bone_channels(arm_obj, frames, joint_names, quats, {joint_names[0]: locations},
+                              name or f"{arm_obj.name} motion")
+
+
+def bake_bone_channels(arm_obj, frames: np.ndarray, bone_names, quaternions: np.ndarray,
+                       locations: dict, name: str):
+    """Key any armature: ``quaternions`` (F, B, 4) wxyz on ``bone_names``' rotation_quaternion and
+    ``locations`` {bone: (F, 3)} on those bones' location, at scene ``frames`` (F,), into a new
+    action ``name`` assigned to ``arm_obj`` (its frame range set to the keys). Returns the action."""
+    frames = np.asarray(frames, dtype=np.float64)
+    channels = ActionChannels(arm_obj, name)
+    for j, bone in enumerate(bone_names):
         path = f'pose.bones["{bone}"].rotation_quaternion'
         for c in range(4):
-            write_keys(channels.new_fcurve(path, c, bone), frames, quats[:, j, c])
-    root = joint_names[0]
-    for c in range(3):
-        write_keys(channels.new_fcurve(f'pose.bones["{root}"].location', c, root), frames, locations[:, c])
+            write_keys(channels.new_fcurve(path, c, bone), frames, quaternions[:, j, c])
+    for bone, values in locations.items():
+        for c in range(3):
+            write_keys(channels.new_fcurve(f'pose.bones["{bone}"].location', c, bone), frames, values[:, c])
     if len(frames):
         channels.action.use_frame_range = True
         channels.action.frame_start = float(frames[0])

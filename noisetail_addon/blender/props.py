@@ -67,6 +67,20 @@ def _layout_items(self, context):
     return _LAYOUT_ITEMS
 
 
+class NoiseTailBonePair(bpy.types.PropertyGroup):
+    """One row of the retarget mapping: an SMPL joint and the target rig's bone that plays it."""
+
+    joint: bpy.props.StringProperty(name="Joint", description="SMPL joint of the solve")
+    bone: bpy.props.StringProperty(name="Bone", description="Bone of the target rig (empty: unmapped)")
+
+
+def _retarget_presets():
+    from ..core.retarget import list_presets
+
+    return [("AUTO", "Automatic", "The shipped preset that fits the rig's bone names, else bones found by "
+                                  "name and hierarchy")] + [(n, n, f"Shipped preset {n}") for n in list_presets()]
+
+
 class NoiseTailSceneSettings(bpy.types.PropertyGroup):
     # ---------------------------------------------------------------- take
     take_object: bpy.props.PointerProperty(
@@ -118,6 +132,20 @@ class NoiseTailSceneSettings(bpy.types.PropertyGroup):
     replace_result: bpy.props.BoolProperty(
         name="Replace previous result", default=True,
         description="After a successful solve, remove this take's previous armature, body and landmarks")
+    # ---------------------------------------------------------------- retarget
+    retarget_target: bpy.props.PointerProperty(
+        name="Target rig", type=bpy.types.Object, description="The armature to bake the solve onto",
+        poll=lambda self, obj: obj.type == "ARMATURE" and obj.noisetail.role != "ARMATURE")
+    retarget_preset: bpy.props.EnumProperty(name="Preset", items=_retarget_presets(),
+                                            description="Which bones play the SMPL joints")
+    retarget_pairs: bpy.props.CollectionProperty(type=NoiseTailBonePair, name="Bone mapping")
+    retarget_pairs_index: bpy.props.IntProperty(name="Active pair", default=0)
+    retarget_contacts: bpy.props.BoolProperty(
+        name="Keep contacts", default=True,
+        description="Feet planted in the solve stay planted on the rig (a root correction and leg IK over each contact)")
+    retarget_all_takes: bpy.props.BoolProperty(
+        name="Every take", default=False,
+        description="Bake every solved take in the file onto the rig (one action each), not just the active one")
     # ---------------------------------------------------------------- status (written by the solve operator)
     solve_running: bpy.props.BoolProperty(name="Solving", default=False)
     solve_progress: bpy.props.FloatProperty(name="Progress", subtype="PERCENTAGE", min=0.0, max=100.0)
@@ -125,7 +153,7 @@ class NoiseTailSceneSettings(bpy.types.PropertyGroup):
     last_report: bpy.props.StringProperty(name="Last report", description="Summary of the last solve")
 
 
-CLASSES = (NoiseTailObjectSettings, NoiseTailSceneSettings)
+CLASSES = (NoiseTailObjectSettings, NoiseTailBonePair, NoiseTailSceneSettings)
 
 
 def register():

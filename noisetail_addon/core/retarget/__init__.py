@@ -1,0 +1,18 @@
+"""Retargeting a solve (the 24-joint SMPL-topology skeleton) onto the user's own rig; bpy-free.
+
+- ``mapping``: which rig bone plays each SMPL joint (presets as JSON in ``assets/retarget/``,
+  automatic detection from names and hierarchy, ``MappingError`` naming what is missing);
+- ``rig``: the rig at rest as core sees it (``RigRest``, filled by ``blender/retarget.py``);
+- ``transfer``: rest-pose alignment, root scaling, world -> pose-bone channels;
+- ``contacts``: planted feet stay planted (contact detection, two-bone leg IK).
+
+Not to be confused with ``training/data/retarget.py``, which brings motion-capture corpora
+(other skeletons) onto the SMPL body to make training data: the opposite direction.
+"""
+
+from .contacts import detect_contacts, plant_feet  # noqa: F401
+from .mapping import (BoneMapping, MappingError, auto_mapping, list_presets,  # noqa: F401
+                      PRESETS_DIR, REQUIRED_JOINTS)
+from .rig import RigError, RigRest  # noqa: F401
+from .transfer import (RetargetPlan, RigMotion, SourcePose, plan_retarget,  # noqa: F401
+                       retarget_motion, swing_rotations)
