@@ -55,6 +55,9 @@ def _free_port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
+WORKER_READY_TIMEOUT_S = 180.0  # a spawned worker loads numpy, ONNX Runtime and the model: slow on a busy machine
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--take", default=str(EXAMPLE))
@@ -68,12 +71,14 @@ def main(argv=None) -> int:
     ap.add_argument("--full-acquire", action="store_true",
                     help="the offline seed budget for (re-)acquisition instead of the live one")
     ap.add_argument("--model", default=None, help="landmark model .onnx (default: the shipped one)")
+    ap.add_argument("--inline-acquire", action="store_true",
+                    help="(re-)acquire on the solver thread, as before the background acquirer (the baseline)")
     ap.add_argument("--json", default=None, help="write the report here")
     args = ap.parse_args(argv)
 
     from noisetail_addon.core.pipeline import live_tracker, open_landmark_model
     from noisetail_addon.core.stream import LiveOptions, LiveSolver
-    from noisetail_addon.core.stream.live import live_track_options
+    from noisetail_addon.core.stream.live import LIVE_SEED, attach_background_acquirer, live_track_options
 
     load_before, stat_before = os.getloadavg(), _cpu_times()
     t0 = time.perf_counter()
@@ -81,6 +86,11 @@ def main(argv=None) -> int:
     tracker = live_tracker(model)
     if not args.full_acquire:
         live_track_options(tracker)
+    if not args.inline_acquire:
+        attach_background_acquirer(tracker, args.model, {} if args.full_acquire else LIVE_SEED)
+        if not tracker.acquirer.wait_ready(WORKER_READY_TIMEOUT_S):  # measure the solve, not the worker's start
+            raise SystemExit(f"the acquisition worker did not start in {WORKER_READY_TIMEOUT_S:.0f} s: "
+                             f"{tracker.acquirer.errors}")
     build_s = time.perf_counter() - t0
 
     options = LiveOptions(smoothing=args.smooth, blas_threads=args.blas_threads or None,
@@ -139,7 +149,8 @@ def main(argv=None) -> int:
     sent = window["received"] + window["lost"] + window["superseded"]
     dropped = window["lost"] + window["queue_dropped"] + window["skipped"] + window["superseded"]  # never solved
     report = {
-        "take": Path(args.take).name, "model": Path(model.path).name, "format": args.format,
+        "take": Path(args.take).name, "acquisition": "inline" if args.inline_acquire else "background process",
+        "model": Path(model.path).name, "format": args.format,
         "rate_target_hz": args.rate,
         "seconds": round(wall, 2), "warmup_s": args.warmup, "tracker_build_s": round(build_s, 2),
         "smoothing": args.smooth, "blas_threads": args.blas_threads, "full_acquire": args.full_acquire,

@@ -138,3 +138,20 @@ def test_a_skipped_calibration_is_named_in_the_report(example, model):
     reason = result.report["calibration"]["skipped"]
     assert "frames labeled confidently" in reason and "needed" in reason
     assert "subject calibration SKIPPED: " + reason in format_report(result.report)
+
+
+@pytest.mark.skipif(not SUBJECT_2.exists(), reason=f"shared data not present: {SUBJECT_2}")
+def test_the_blind_solve_of_cmu_subject_2_calibrates_and_labels_the_legs(model):
+    """CMU 02_05 (subject 2): the shipped network sees the lower body from behind (its LKNE on
+    the recording's RKNE in 98 % of frames). Before the relabeling seeds and the labeling-gated
+    calibration the blind solve labeled 63 % of the points right and never calibrated."""
+    from noisetail_addon.core.evaluate_real import evaluate_real
+
+    report = evaluate_real(SUBJECT_2, model, frames="0:600", options=SolveOptions())
+    calibration = report["solve"]["calibration"]
+    assert "skipped" not in calibration and calibration["frames"] >= 20, calibration
+    assert report["solve"]["mode"] == "tracked+calibrated"
+    assert report["labeling"]["f1"] > 0.88, report["labeling"]
+    per_marker = report["all_recorded"]["per_marker"]
+    for marker in ("LTHI", "LKNE", "LSHN", "RTHI", "RKNE", "RSHN"):  # the legs the network swaps
+        assert per_marker[marker]["rmse_mm"] < 50, (marker, per_marker[marker])

@@ -40,6 +40,12 @@ class CalibrationOptions:
     placement: str = "offset"  # "vertex": slide on the surface at fixed stand-off; "standoff": +own stand-off
     standoff_range: tuple[float, float] = (0.0, 0.08)  # metres; wrist bars stand ~7 cm off the skin
     max_offset: float = 0.03  # metres of free rest-frame offset (mode "offset")
+    # A marker's new vertex lies within this of its vertex in the layout given, in the rest pose
+    # (None: anywhere on the body). A blind solve's labels can be wrong for a stretch (a foot's
+    # heel and toe swapped); left free, the placement step moves a marker to wherever its wrongly
+    # labeled points are, and the swap is then learned for good. Labs place a marker within a
+    # segment's length of where a layout puts it, not on another part of the body.
+    max_move: float | None = None
     # Pull of each shape coefficient toward 0, per frame, in metres of marker error per unit of beta:
     # the shape is one for the whole take, so its prior is counted once per frame it explains. Weak
     # priors let the shape absorb marker placement (betas of 20-30, absurd bodies).
@@ -120,6 +126,7 @@ class _Calibrator:
                  progress: bool):
         self.body, self.options, self.observed = body, options, observed
         self.layout = layout.with_joints([])
+        self.home = [m.vertex for m in self.layout.markers]  # each marker's vertex in the layout given
         self.betas = np.zeros(body.num_betas)
         self.rot = self.trans = None
         self.weights = np.isfinite(observed).all(-1).astype(np.float64)
@@ -184,7 +191,11 @@ class _Calibrator:
             else:
                 standoff = np.clip(np.einsum("vc,vc->v", target - rest_all, normals_all), low, high)
             miss = target - rest_all - standoff[:, None] * normals_all
-            vertex = int(np.argmin(np.einsum("vc,vc->v", miss, miss)))
+            cost = np.einsum("vc,vc->v", miss, miss)
+            if options.max_move is not None:
+                far = np.linalg.norm(rest_all - rest_all[self.home[m]], axis=1) > options.max_move
+                cost = np.where(far, np.inf, cost)
+            vertex = int(np.argmin(cost))
             offset = (0.0, 0.0, 0.0)
             if options.placement == "offset":
                 vec = miss[vertex]

@@ -25,6 +25,11 @@ class Calibration:
 # further from the shipped sites than any such radius (CMU 02_05, HDM05: no frame passed one).
 CALIBRATION_COUNT_FRACTION = 0.9
 CALIBRATION_MIN_FRAMES = 20  # fewer confident frames than this: too little to place 41 markers
+# How far the subject calibration may move a marker from its layout site (rest pose): the
+# asymmetry markers of the CMU set sit up to 0.3 of a segment (about 13 cm of a shin) from where
+# another subject wears them; a marker further away is a label the first labeling got wrong
+# (a foot's heel and toe: 20-25 cm apart), which the calibration must not learn.
+CALIBRATION_MAX_MOVE_M = 0.15
 
 
 def confident_frames(tracked) -> np.ndarray:
@@ -52,7 +57,7 @@ def calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout
         return None, {"skipped": f"only {int(confident.sum())} of {len(confident)} frames labeled confidently "
                                  f"({gate}); {CALIBRATION_MIN_FRAMES} needed"}
     options = CalibrationOptions(rounds=opts.calibration_rounds, frame_step=1, max_frames=opts.calibration_frames,
-                                 min_matched_fraction=0.25)
+                                 min_matched_fraction=0.25, max_move=CALIBRATION_MAX_MOVE_M)
     labeled_take = MarkerTake(points=labeled, fps=take.fps, valid=confident, labels=layout.marker_labels,
                               source_path=take.source_path or "take", first_frame=take.first_frame)
     try:

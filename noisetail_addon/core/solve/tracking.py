@@ -24,6 +24,7 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
     Returns (TrackResult, layout, fitter, calibration or None, the calibration's report: what
     it learned from, or why it was skipped)."""
     from ..track import TrackOptions, Tracker, track_take
+    from ..track.tracker import relabel_take
 
     points = np.asarray(take.points, dtype=np.float64)
     visible_count = np.isfinite(points).all(-1).sum(1)
@@ -43,6 +44,7 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
     calibration = None
     note = {"skipped": "off (the solve was asked not to calibrate the subject)"}
     betas = opts.betas
+    tracked = None
     passes = opts.calibration_passes if opts.calibrate else 0
     done_passes = 0
     final = passes == 0
@@ -52,6 +54,9 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
             break
         t0 = time.perf_counter()
         tracker = Tracker(fitter, track_options)
+        # Every pass is tracked afresh (new seeds with the subject's placement): relabeling each
+        # frame from the last pass's body (``relabel_take``) keeps that pass's mistakes (CMU 02_05
+        # blind: 30.3 mm tracked afresh, 54.6 mm relabeled; the first pass's feet stay wrong).
         tracked_span = track_take(points[:span], usable[:span], take.fps, tracker, network, betas=betas,
                                   progress=progress if final else None, cancel=cancel)
         for k, v in tracked_span.timings.items():
@@ -97,8 +102,8 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
         if found:
             layout, fitter = found_layout, make_fitter(body, found_layout, opts)
             t0 = time.perf_counter()
-            tracked = track_take(points, usable, take.fps, Tracker(fitter, track_options), network,
-                                 betas=betas, progress=progress, cancel=cancel)
+            tracked = relabel_take(points, usable, take.fps, Tracker(fitter, track_options), network, tracked,
+                                   tracked.betas, progress=progress, cancel=cancel)
             timings["track_total_s"] = timings.get("track_total_s", 0.0) + time.perf_counter() - t0
             tracked.discovered = list(found)
     if cancel is not None and cancel.is_set() and calibration is None:

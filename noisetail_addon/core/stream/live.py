@@ -22,9 +22,11 @@ After a stall (a re-acquisition takes ~150-250 ms on two busy cores) the newest 
 the loop then solves a few frames ``bridge_step_s`` apart (from the queue) up to the newest
 instead of jumping, so one stall does not cascade into re-acquisition after re-acquisition.
 Re-acquisition: besides the tracker's own (every frame that does not hold gets a network
-retry), the tracker is reset -- so the next frame is acquired from scratch -- after
-``reacquire_after_lost`` consecutive lost frames, after a gap of ``reacquire_after_gap_s`` in
-the capture clock (the subject may have moved anywhere) and when the sender restarts.
+retry: in a background process by default, ``core.stream.acquire``, so the loop never stalls on
+it), the tracker is reset -- so the next frame is acquired from scratch -- after
+``reacquire_after_lost`` consecutive lost frames (inline acquisition only), after a gap of
+``reacquire_after_gap_s`` in the capture clock (the subject may have moved anywhere) and when
+the sender restarts.
 """
 
 from __future__ import annotations
@@ -105,8 +107,12 @@ def live_track_options(tracker) -> None:
     tracker.tracker = Tracker(inner.fitter, replace(inner.options, **LIVE_SEED))
 
 
-def default_tracker_factory(model_path=None, body=None, layout=None, betas=None, fast_acquire: bool = True):
-    """A factory building ``core.pipeline.live_tracker`` with the shipped (or given) model."""
+def default_tracker_factory(model_path=None, body=None, layout=None, betas=None, fast_acquire: bool = True,
+                            background_acquire: bool = True):
+    """A factory building ``core.pipeline.live_tracker`` with the shipped (or given) model.
+    ``background_acquire``: (re-)acquisition runs in a worker process
+    (``core.stream.acquire``), so the real-time step never waits for the network and its seed
+    fits; off: inline, as the offline solve does."""
 
     def build():
         from ..pipeline import live_tracker, open_landmark_model
@@ -114,9 +120,22 @@ def default_tracker_factory(model_path=None, body=None, layout=None, betas=None,
         tracker = live_tracker(open_landmark_model(model_path), body=body, layout=layout, betas=betas)
         if fast_acquire:
             live_track_options(tracker)
+        if background_acquire:
+            attach_background_acquirer(tracker, model_path, LIVE_SEED if fast_acquire else {})
         return tracker
 
     return build
+
+
+def attach_background_acquirer(tracker, model_path=None, track_options: dict | None = None) -> None:
+    """Give a CausalTracker a ``BackgroundAcquirer`` building the same tracker (its body, layout,
+    shape and ``track_options``) in its worker process, in place."""
+    from .acquire import AcquireSpec, BackgroundAcquirer
+
+    landmarks = tracker.tracker.fitter.fl
+    tracker.acquirer = BackgroundAcquirer(AcquireSpec(
+        model_path=None if model_path is None else str(model_path), body=landmarks.body.source_path or None,
+        layout=landmarks.layout, betas=np.array(tracker.betas), track_options=dict(track_options or {})))
 
 
 def _percentiles(values) -> dict:
@@ -203,6 +222,9 @@ class LiveSolver:
         finally:
             if previous_blas:
                 set_blas_threads(max(previous_blas))
+            close = getattr(self.tracker, "close", None)
+            if close is not None:
+                close()  # the background acquirer's worker process, if any
             self.cpu_s = time.thread_time() - cpu0
 
     def _pick(self, frames: list[CloudFrame]) -> list[CloudFrame]:
@@ -238,7 +260,11 @@ class LiveSolver:
             gap = frame.capture_time - self._last_capture
             if gap < 0 or gap > o.reacquire_after_gap_s:
                 reason = "gap"
-        if self._lost_run >= o.reacquire_after_lost:
+        background = getattr(self.tracker, "acquirer", None) is not None
+        # A background acquirer re-acquires a lost track from its pose and from a cold start (its
+        # seeds include the rest pose aligned to the network) without stalling; a reset would
+        # acquire the next frame inline, the stall the worker is there to avoid.
+        if self._lost_run >= o.reacquire_after_lost and not background:
             reason = "lost"
         if reason is not None and self.tracker.state is not None:
             self.tracker.reset()

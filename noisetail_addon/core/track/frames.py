@@ -16,9 +16,8 @@ TRACK_STATES = (TRACK_SEED, TRACK_FORWARD, TRACK_BACKWARD, TRACK_REACQUIRED, TRA
 
 
 
-_FIELDS = ("assign", "conf", "dist", "rot", "trans", "sigma", "body", "residual", "marker_residual", "energy",
-           "visible", "done",
-           "state")
+_FIELDS = ("assign", "conf", "dist", "rot", "trans", "sigma", "body", "residual", "marker_residual", "hypothesis",
+           "visible", "done", "state")
 
 
 class Frames:
@@ -37,7 +36,7 @@ class Frames:
         self.visible = np.zeros(num_frames, dtype=np.int64)  # observed points in the frame
         self.done = np.zeros(num_frames, dtype=bool)
         self.state = np.full(num_frames, state, dtype=object)
-        self.energy = np.zeros(num_frames)  # the pose prior's energy of the fitted pose (see seed.pose_energy)
+        self.hypothesis = np.full(num_frames, "", dtype=object)  # the seed start a frame was labeled from
         self.tried = np.zeros(num_frames, dtype=bool)  # the network was asked for this frame (a step's output)
 
     def count(self, idx=slice(None)):

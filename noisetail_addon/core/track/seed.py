@@ -29,12 +29,16 @@ def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: 
       shipped network faces backwards, is solved by the whole turn; CMU 02_05, whose lower body
       it sees from behind, by the lower one.
     ``init``: (rot, trans) to start the fits from (a re-acquired frame starts from its track's
-    last pose: a few iterations instead of a cold fit; it already faces the right way, so the
-    whole-body half turn is not tried)."""
+    last pose: a few iterations instead of a cold fit), and only the relabelings in
+    ``tracker.reacquire_relabelings`` are tried (by default those that won a seed of the take:
+    the network's mistakes on a subject repeat; the whole-body half turn never, a track already
+    faces the right way)."""
     chunk = tracker.options.chunk
     count = len(idx)
-    maps = [m for name, m in tracker.relabelings.items() if init is None or name != "half_turn"]
-    num_hypotheses = 3 + len(maps)
+    names = [name for name in tracker.relabelings if init is None or name in tracker.reacquire_relabelings]
+    maps = [tracker.relabelings[name] for name in names]
+    names = list(SEED_STARTS) + names
+    num_hypotheses = len(names)
     hypotheses = Frames(num_hypotheses * count, tracker.num_markers, tracker.num_landmarks, frames.rot.shape[1])
     hypotheses.state[:] = np.tile(frames.state[idx], num_hypotheses)
     rows_all = np.arange(num_hypotheses * count)
@@ -68,6 +72,7 @@ def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: 
         tracker.associate_batch(hypotheses.body, gates, all_points, hypotheses, rows_all)
         tracker.fit_assigned(all_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), tracker.refit)
         gates = tracker.body_gate(hypotheses.sigma)
+    hypotheses.hypothesis[:] = np.repeat(np.array(names, dtype=object), count)
     score = seed_score(tracker, hypotheses).reshape(num_hypotheses, count)
     pick = np.argmax(score, axis=0) * count + np.arange(count)
     frames.copy_rows(hypotheses, idx, pick)
@@ -103,6 +108,9 @@ def seed_score(tracker, frames: Frames, idx=slice(None)) -> np.ndarray:
     """The tracker's score (points explained less the pose's implausibility), less the residual
     in metres (which breaks ties)."""
     return tracker.score(frames, idx) - np.clip(frames.residual[idx], 0, 1)
+
+
+SEED_STARTS = ("own", "turned", "rest")  # the hypotheses besides the relabelings, in seed_frames' order
 
 
 def half_turn_partners(rest_landmarks: np.ndarray, num_markers: int, members=None) -> np.ndarray:
@@ -191,6 +199,11 @@ def seed_lanes(tracker, points: np.ndarray, usable: np.ndarray, fps: float, lane
         score = seed_score(tracker, frames, c)
         seeds.append(int(c[np.argmax(score)]))
     seeds = np.array(seeds)
+    # Re-acquisition tries the relabelings that explained a seed of this take best: the network's
+    # mistake on a subject repeats (CMU 02_05: the lower body turned); on a take it labels right,
+    # a re-acquisition costs what it did before the relabelings existed.
+    won = {str(h) for h in frames.hypothesis[seeds]}
+    tracker.reacquire_relabelings = won & set(tracker.relabelings) - {"half_turn"}
     typical = max(1, int(np.median(frames.count(seeds))))
     kept = Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
     kept.copy_rows(frames, seeds)

@@ -88,6 +88,9 @@ class TrackOptions:
     refit_stage1: int = 4
     refit_stage2: int = 4
     min_points: int = 8  # a frame with fewer observed points is not tracked
+    # Relabeling a take from an earlier labeling's bodies (after a calibration): associate -> refit
+    # rounds per frame (the second's gates come from the first's sigma).
+    relabel_rounds: int = 2
     chunk: int = 256  # frames per fit call (bounds the Jacobians' memory)
 
 
@@ -146,6 +149,9 @@ class Tracker:
         self.refit = replace(fo, stage1_iterations=o.refit_stage1, stage2_iterations=o.refit_stage2)
         rest = fitter.fl(np.zeros(fitter.num_betas)).reshape(-1, 3)
         self.relabelings = relabelings(fitter.fl.body, fitter.fl.layout, rest)
+        # Those a re-acquisition tries (seed_frames with a start pose): all until the take's
+        # seeds say which the network needs (seed_lanes).
+        self.reacquire_relabelings = set(self.relabelings) - {"half_turn"}
 
     # ------------------------------------------------------------------ pieces
     def targets_from(self, points: np.ndarray, assign: np.ndarray) -> np.ndarray:
@@ -189,7 +195,6 @@ class Tracker:
             marker_residual = fit.residuals[:, :self.num_markers]
             frames.marker_residual[rows] = np.where(assigned, marker_residual, np.nan)
             frames.residual[rows] = _median_assigned_residual(marker_residual, assigned)
-            frames.energy[rows] = pose_energy(self.fitter, fit.rot_local)
             frames.done[rows] = True
 
     def predict(self, observed_prev, observed_prev2, body_prev, body_prev2, offset):
@@ -219,7 +224,10 @@ class Tracker:
         ``seed.PLAUSIBLE_POSE_ENERGY``): a body that explains the points only by a pose no one
         takes (legs crossed through each other, a pelvis turned against the chest) loses to one
         that explains them as well with a plausible pose."""
-        return frames.score(self.options.explained_radius, idx) - implausibility(frames.energy[idx])
+        # The energy is computed here, for the frames compared, not on every fitted frame: a live
+        # step compares nothing (and pays nothing) until a re-acquired body competes with it.
+        return frames.score(self.options.explained_radius, idx) - implausibility(pose_energy(self.fitter,
+                                                                                              frames.rot[idx]))
 
     def holds(self, frames: Frames, idx, typical: int) -> np.ndarray:
         """Tracking holds a frame that assigned most of the markers it could (the take's typical
@@ -282,6 +290,18 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
 
     # ------------------------------------------------------------ repair the runs that did not hold
     started = time.perf_counter()
+    holds = _repair_runs(tracker, points, frames, usable, betas, typical, run_network, cancel, interval)
+    timings["repair_s"] = time.perf_counter() - started
+    return _result(frames, betas, typical, network_frames, timings, o.explained_radius, holds)
+
+
+def _repair_runs(tracker: Tracker, points, frames: Frames, usable, betas, typical, run_network, cancel,
+                 interval: int) -> np.ndarray:
+    """Every run of frames that did not hold is tracked again from the nearest frame that held on
+    each side (backward from the frame after the run, forward from the frame before it); each
+    frame keeps the pass that labeled it best. Marks the frames that still do not hold lost;
+    returns (F,) holds."""
+    num_frames = len(points)
     holds = np.zeros(num_frames, dtype=bool)
     done = np.flatnonzero(frames.done)
     holds[done] = tracker.holds(frames, done, typical)
@@ -301,8 +321,57 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
                     keep_better=True, interval=interval)
         done = np.flatnonzero(frames.done)
         holds[done] = tracker.holds(frames, done, typical)
-    timings["repair_s"] = time.perf_counter() - started
     frames.state[frames.done & ~holds & (frames.state != TRACK_SEED)] = TRACK_LOST
+    return holds
+
+
+def relabel_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Tracker, network,
+                 previous: TrackResult, betas, progress=None, cancel=None) -> TrackResult:
+    """Label the take again from an earlier labeling's bodies: after a subject calibration the
+    frames are the same and the placement better, so each frame's own earlier body is a closer
+    prediction than any from the frame before it, and every frame is relabeled at once (chunks
+    of ``chunk``: associate to the body, one tracking fit step, ``relabel_rounds`` times) instead
+    of tracked one after another. Runs that then do not hold are repaired by tracking, as in
+    ``track_take``. For a placement that changed at a few markers (a marker found away from its
+    site): it keeps the earlier labeling's mistakes elsewhere, so a calibration pass tracks afresh."""
+    import time
+
+    o = tracker.options
+    num_frames = len(points)
+    timings = {"network_s": 0.0, "relabel_s": 0.0, "repair_s": 0.0}
+    network_frames = 0
+
+    def run_network(idx):
+        nonlocal network_frames
+        t0 = time.perf_counter()
+        targets, sigma = network(idx)
+        network_frames += len(idx)
+        timings["network_s"] += time.perf_counter() - t0
+        return targets, sigma
+
+    started = time.perf_counter()
+    betas = np.asarray(betas, dtype=np.float64)
+    frames = Frames(num_frames, tracker.num_markers, tracker.num_landmarks, tracker.fitter.body.num_joints)
+    rows = np.flatnonzero(usable[:len(previous.state)] & (previous.state != TRACK_UNUSABLE))
+    frames.state[rows] = previous.state[rows]
+    for start in range(0, len(rows), o.chunk):
+        chunk = rows[start:start + o.chunk]
+        rot, trans, sigma = previous.rot[chunk], previous.trans[chunk], previous.sigma[chunk]
+        for _ in range(o.relabel_rounds):
+            gates = tracker.body_gate(sigma)
+            tracker.associate_batch(tracker.body_markers(betas, rot, trans), gates, points[chunk], frames, chunk)
+            tracker.fit_assigned(points[chunk], frames, chunk, betas, (rot, trans), tracker.track_fit)
+            rot, trans, sigma = frames.rot[chunk], frames.trans[chunk], frames.sigma[chunk]
+        if progress is not None:
+            progress(min(start + o.chunk, len(rows)), len(rows))
+        if cancel is not None and cancel.is_set():
+            break
+    timings["relabel_s"] = time.perf_counter() - started
+    typical = previous.typical_count
+    started = time.perf_counter()
+    interval = max(1, int(round(o.reacquire_interval_s * fps)))
+    holds = _repair_runs(tracker, points, frames, usable, betas, typical, run_network, cancel, interval)
+    timings["repair_s"] = time.perf_counter() - started
     return _result(frames, betas, typical, network_frames, timings, o.explained_radius, holds)
 
 
@@ -356,6 +425,15 @@ def start_state(points, frames: "Frames", rows, offset_smoothing: float = 1.0) -
                       frames.rot[rows].copy(), frames.trans[rows].copy(), frames.sigma[rows].copy(), offset_smoothing)
 
 
+def needs_network(tracker: Tracker, out: Frames, typical: int) -> np.ndarray:
+    """(B,) the frames that ask the network again: tracking lost hold, or markers and recorded
+    points are both left over (a limb lost at a take's start, the network's bad T-pose, leaves
+    its markers unassigned while the frame still holds on the rest)."""
+    count = out.count()
+    incomplete = np.minimum(out.visible - count, tracker.num_markers - count) >= tracker.options.incomplete_markers
+    return ~tracker.holds(out, np.arange(len(count)), typical) | incomplete
+
+
 def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, typical, run_network, names,
           may_reacquire: np.ndarray | None = None) -> "Frames":
     """One frame for each of B tracks: predict -> associate -> fit -> (re-acquire where lost).
@@ -372,13 +450,7 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     local = np.arange(batch)
     tracker.associate_batch(predicted, gates, points_now, out, local)
     tracker.fit_assigned(points_now, out, local, betas, (state.rot, state.trans), tracker.track_fit)
-    # The network is asked where tracking lost hold, and where markers and recorded points are
-    # both left over: a limb lost at a take's start (the network's bad T-pose) leaves its markers
-    # unassigned while the frame still holds on the rest.
-    leftover_points = out.visible - out.count()
-    leftover_markers = num_markers - out.count()
-    incomplete = np.minimum(leftover_points, leftover_markers) >= tracker.options.incomplete_markers
-    lost_mask = ~tracker.holds(out, local, typical) | incomplete
+    lost_mask = needs_network(tracker, out, typical)
     if may_reacquire is not None:
         lost_mask &= may_reacquire
     out.tried = lost_mask & (run_network is not None)
@@ -465,10 +537,20 @@ class CausalTracker:
     (one frame's cloud -> landmark targets (1, L, 3) and sigma (1, L) or None); the others are
     predicted from the frames before them. ``typical``: the number of markers a frame of this
     subject assigns (learned as it runs when not given, see ``typical``); ``fps``: the stream's
-    rate (paces re-acquisition tries)."""
+    rate (paces re-acquisition tries).
 
-    def __init__(self, tracker: Tracker, betas, network=None, typical: int | None = None, fps: float = 120.0):
-        self.tracker, self.network = tracker, network
+    ``acquirer`` (a ``core.stream.acquire.BackgroundAcquirer``): re-acquisition runs in its
+    worker process instead of inside ``step``; a tracked frame never waits for it. A tracked
+    frame that needs the network sends its cloud and goes on tracked; when the answer comes, the
+    seeded body (tracked by the worker through the clouds sent meanwhile) is carried to the frame
+    at hand by one tracking step and replaces the track only where it explains that frame better.
+    A frame with no track (the first, one after a gap in the stream) and any frame before the
+    worker is ready (it loads the model) are acquired inline: there is no track to keep in time."""
+
+    def __init__(self, tracker: Tracker, betas, network=None, typical: int | None = None, fps: float = 120.0,
+                 acquirer=None):
+        self.tracker, self.network, self.acquirer = tracker, network, acquirer
+        self._requested_points = None  # the cloud the acquirer is seeding
         self.betas = np.asarray(betas, dtype=np.float64)
         self.fixed_typical = typical
         self.state: TrackState | None = None
@@ -500,10 +582,55 @@ class CausalTracker:
         seed_frames(tracker, points[None], targets, sigma, self.betas, out, np.arange(1))
         return out
 
+    def close(self) -> None:
+        """Stop the background acquirer's worker, if any."""
+        if self.acquirer is not None:
+            self.acquirer.close()
+
+    def _request(self, points: np.ndarray, out: "Frames | None") -> None:
+        self.acquirer.submit(points, None if out is None else (out.rot[0], out.trans[0]), self.typical)
+
+    def _collect(self, points: np.ndarray, name: str) -> "Frames | None":
+        """The acquirer's answer, if one came, carried to ``points`` by one tracking step from the
+        newest frame the worker reached (it tracks the seeded body through the clouds forwarded
+        while it worked, so the step spans a frame or two, not the whole acquisition)."""
+        answer = self.acquirer.poll()
+        if answer is None:
+            self.acquirer.forward(points)
+            return None
+        out, _, state, _ = answer
+        if not out.done[0]:
+            return None
+        carried = _step(self.tracker, points[None], state, self.betas, self.typical, None, [name])
+        return carried if carried.done[0] else None
+
+    def _background_step(self, points: np.ndarray) -> tuple["Frames", bool]:
+        """A tracked frame with a background acquirer: (this frame's result, whether it starts a
+        new track: the acquirer's answer, carried here, explained it better)."""
+        tracker = self.tracker
+        out = _step(tracker, points[None], self.state, self.betas, self.typical, None, [TRACK_FORWARD])
+        carried = self._collect(points, TRACK_REACQUIRED)
+        if carried is not None and tracker.score(carried)[0] > tracker.score(out)[0]:
+            return carried, True
+        if self.cooldown <= 0 and bool(needs_network(tracker, out, self.typical)[0]):
+            self._request(points, out)
+            self.cooldown = self.interval
+        else:
+            self.cooldown -= 1
+        return out, False
+
     def step(self, points) -> CausalFrame:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         tracker = self.tracker
-        if self.state is None:
+        if self.acquirer is not None and getattr(self.acquirer, "dead", False):
+            self.acquirer = None  # its worker is gone (reported in its errors): acquire inline
+        if self.acquirer is not None and not self.acquirer.ready:
+            self.acquirer.poll()  # until its worker has loaded the model, acquire inline (as without it)
+        if self.acquirer is not None and self.acquirer.ready and self.state is not None:
+            out, restart = self._background_step(points)
+            if restart:
+                self.state = None
+        elif self.state is None:
             out = self._acquire(points)
         else:
             network = None if self.network is None else (lambda rows: self.network(points))
