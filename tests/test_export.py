@@ -175,3 +175,27 @@ def test_card_counts_a_warm_start_and_names_the_exported_checkpoint():
     name = variant_config("ours", args, {}, seed=1).name
     assert "`training/configs/balanced_ours.json`" in config_text(name)
     assert config_text("smoke") == "`smoke` (`training/configs`)" and config_text("nowhere") == "`nowhere`"
+
+
+def test_card_gives_the_real_takes_first_and_the_wide_placement(exported, tmp_path):
+    from training.export import placement_text, training_summary
+
+    net, _ = exported
+    ckpt = {"summary": {"config": "cpu_points_wide"}, "step": 3,
+            "config": {"source": {"synth": {"placement": {"prob": 0.8, "missing_prob": 0.1}}}}}
+    summary = training_summary(ckpt)
+    assert summary["placement"]["prob"] == 0.8
+    text = placement_text(summary["placement"])
+    assert "80 % of samples" in text and "LTHI/RTHI/LSHN/RSHN/LFRM/RFRM" in text and "p = 0.1" in text
+    assert placement_text(None) == "" and "placement" not in training_summary({"config": {"source": {}}})
+    limbs = {name: {"on_own_pct": 99.0} for name in ("left_leg", "right_leg", "left_arm", "right_arm", "torso_head")}
+    report = {"frames": 10, "radius_mm": 30.0, "median_error_mm": 1.5, "markers_on_own_pct": 98.0, "limbs": limbs,
+              "swaps_pct": {"legs_swapped": 0.0, "arms_swapped": 0.0, "feet_swapped": 0.0, "half_turn": None,
+                            "mirrored": 0.0}}
+    card = write_model_card(tmp_path / "card.md", net.spec, summary, "tiny.onnx",
+                            real_takes={"../shared/data/c3d/01_01.c3d": report}).read_text()
+    assert card.index("## Real takes (the network alone)") < card.index("## Validation")
+    assert "| 01_01.c3d | 10 | 1.5 | 98.0 | 99.0 |" in card and "within 30 mm" in card
+    assert "wide per-subject marker placement" in card
+    plain = write_model_card(tmp_path / "plain.md", net.spec, {"config": "test"}, "tiny.onnx").read_text()
+    assert "## Real takes" not in plain and "wide per-subject" not in plain

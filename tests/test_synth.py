@@ -20,7 +20,9 @@ from training.synth import render_torch as rt
 from training.synth.augment import (
     augment_shape, flip_pose, mirror_label_permutation, mirror_points, yaw_pose,
 )
-from training.synth.config import AugmentConfig, CorruptionConfig, SynthConfig, preset
+from training.synth.config import (
+    CMU_ALONG_SEGMENT, AugmentConfig, CorruptionConfig, PlacementConfig, SynthConfig, preset,
+)
 from training.synth.corrupt import make_ghosts, marker_statistics, occlude, shift
 from training.synth.lbs_torch import TorchLandmarks
 from training.synth.motion import MotionSource, RandomPoseSource
@@ -494,3 +496,131 @@ def test_motion_source_and_benchset(tmp_path, body, layout):
     clip = int(arrays["clip_ids"][i][1:])
     with np.load(corpus / f"clip{clip}.npz") as data:
         assert np.allclose(data["poses"][arrays["frame_ids"][i]], arrays["poses"][i])
+
+
+# ------------------------------------------------------------------------------ wide placement (issue 23)
+def _rest_frames(count, num_betas=16):
+    """``count`` frames of the rest pose (zero rotations, zero translation)."""
+    from training.synth.motion import MotionFrames
+    return MotionFrames(betas=np.zeros((count, num_betas), np.float32),
+                        poses=np.zeros((count, 24, 3), np.float32), trans=np.zeros((count, 3), np.float32),
+                        clip=np.zeros(count, np.int64), frame=np.zeros(count, np.int64))
+
+
+def _placement_synth(body, prob, seed=5, **placement):
+    from noisetail_addon.core.layouts import load_layout
+    config = preset("clean", resolution=16, render_views=False)
+    config.augment = AugmentConfig.none()
+    config.placement = PlacementConfig(prob=prob, **placement)
+    return Synthesizer(body, load_layout("cmu41", body), config, seed=seed)
+
+
+def _segment_fraction(body, points, start, end):
+    joints = body.J_template
+    a, c = joints[body.joint_index(start)], joints[body.joint_index(end)]
+    return (points - a) @ (c - a) / float((c - a) @ (c - a))
+
+
+def test_placement_off_keeps_the_stream_bit_for_bit(body):
+    """prob 0 (the default) draws nothing: the same batch as a config without the section."""
+    from noisetail_addon.core.layouts import load_layout
+    cmu = load_layout("cmu41", body)
+    frames = _frames(np.random.default_rng(4), 64)
+    plain = SynthConfig.from_dict(preset("paper", resolution=16, render_views=False).to_dict() | {"placement": {}})
+    zero = SynthConfig.from_dict(plain.to_dict() | {"placement": {"prob": 0.0, "missing_prob": 0.5}})
+    one, two = (Synthesizer(body, cmu, c, seed=4).synthesize(frames) for c in (plain, zero))
+    assert one.placed is None and two.placed is None
+    assert torch.equal(one.cloud.nan_to_num(7.0), two.cloud.nan_to_num(7.0))
+    assert torch.equal(one.targets_world, two.targets_world) and torch.equal(one.cloud_labels, two.cloud_labels)
+
+
+def test_placement_draws_the_asymmetry_markers_per_side_either_side_higher(body):
+    count = 2000
+    synth = _placement_synth(body, prob=1.0, skin_offset_sigma=0.0)
+    batch = synth.synthesize(_rest_frames(count))
+    labels = batch.landmark_labels
+    assert batch.placed.all()
+    fractions = {}
+    for label, start, end in CMU_ALONG_SEGMENT:
+        t = _segment_fraction(body, batch.targets_world[:, labels.index(label)].double().numpy(), start, end)
+        fractions[label] = t
+        # the range, and spread over it (uniform: a quarter of the draws in each quarter of the range)
+        assert t.min() > 0.25 - 0.02 and t.max() < 0.75 + 0.02, label
+        assert binomial_ok(int((t < 0.375).sum()), count, 0.25), label
+    for left, right in (("LTHI", "RTHI"), ("LSHN", "RSHN"), ("LFRM", "RFRM")):
+        higher = int((fractions[left] < fractions[right]).sum())  # nearer the hip / knee / elbow
+        assert binomial_ok(higher, count, 0.5), (left, right, higher)  # either side higher, equally often
+        assert abs(np.corrcoef(fractions[left], fractions[right])[0, 1]) < 0.1  # drawn independently
+    # the layout's own sites: the left thigh marker is the higher one (issue 23's cue)
+    own = _placement_synth(body, prob=0.0).synthesize(_rest_frames(1))
+    at_rest = own.targets_world[0].double().numpy()
+    t_left = _segment_fraction(body, at_rest[labels.index("LTHI")], "left_hip", "left_knee")
+    t_right = _segment_fraction(body, at_rest[labels.index("RTHI")], "right_hip", "right_knee")
+    assert t_left < t_right
+
+
+def test_placement_slides_every_marker_in_the_skin_independently_per_side(body):
+    count, sigma, limit = 1000, 0.015, 0.04
+    frames = _frames(np.random.default_rng(6), count)
+    wide = _placement_synth(body, prob=0.5, skin_offset_sigma=sigma, skin_offset_max=limit).synthesize(frames)
+    own = _placement_synth(body, prob=0.0).synthesize(frames)
+    num = wide.num_markers
+    assert torch.allclose(wide.targets_world[:, num:], own.targets_world[:, num:])  # joints do not move
+    sorted_cloud = wide.cloud[:, :num].sort(dim=1).values  # clean: the input is the (moved) targets
+    assert torch.allclose(sorted_cloud, wide.targets_world[:, :num].sort(dim=1).values)
+    assert binomial_ok(int(wide.placed.sum()), count, 0.5)
+    move = (wide.targets_world[:, :num] - own.targets_world[:, :num]).norm(dim=-1)
+    assert move[~wide.placed].max() < 1e-6  # the others keep the layout's sites
+    labels = wide.landmark_labels
+    still = [i for i, label in enumerate(labels[:num]) if label not in {m for m, _, _ in CMU_ALONG_SEGMENT}]
+    slid = move[wide.placed][:, still]
+    assert slid.max() <= limit + 2e-3  # clamped (the posed skin frame may stretch a little)
+    rayleigh_mean = sigma * math.sqrt(math.pi / 2.0)  # mean length of a 2-D N(0, sigma^2) offset
+    assert abs(float(slid.mean()) - rayleigh_mean) < 0.2 * rayleigh_mean
+    left, right = labels.index("LFHD"), labels.index("RFHD")
+    offset = wide.targets_world[:, :num] - own.targets_world[:, :num]
+    dx_left, dx_right = offset[wide.placed, left, 1], offset[wide.placed, right, 1]  # vertical slides
+    assert abs(np.corrcoef(dx_left.numpy(), dx_right.numpy())[0, 1]) < 0.15  # not mirrored
+
+
+def test_placement_drops_asymmetry_markers_from_the_input_only(body):
+    count = 2000
+    batch = _placement_synth(body, prob=1.0, missing_prob=0.3).synthesize(_rest_frames(count))
+    moved = [batch.landmark_labels.index(m) for m, _, _ in CMU_ALONG_SEGMENT]
+    gone = ~batch.marker_present[:, moved]
+    assert binomial_ok(int(gone.sum()), count * len(moved), 0.3)
+    others = [i for i in range(batch.num_markers) if i not in moved]
+    assert batch.marker_present[:, others].all()
+    assert torch.equal(batch.mask.sum(1), batch.marker_present.sum(1))  # the missing ones are not in the cloud
+    assert torch.isfinite(batch.targets_world).all()  # their targets stay
+
+
+def test_placement_config_errors(body):
+    with pytest.raises(ValueError, match="along_range"):
+        PlacementConfig(prob=1.0, along_range=(0.8, 0.2))
+    with pytest.raises(ValueError, match="missing_prob"):
+        PlacementConfig(missing_prob=1.5)
+    with pytest.raises(ValueError, match="'LTHI' names joint 'left_thigh'"):
+        _placement_synth(body, prob=1.0, along_segment=(("LTHI", "left_thigh", "left_knee"),))
+    from noisetail_addon.core.layouts import load_layout
+    config = preset("clean", resolution=16)
+    config.placement.prob = 0.5
+    config.layout_randomization.enabled = True
+    with pytest.raises(ValueError, match="enable one of them"):
+        Synthesizer(body, load_layout("cmu41", body), config)
+    from_json = SynthConfig.from_dict({"placement": {"prob": 0.5, "along_segment": [["LTHI", "left_hip", "left_knee"]],
+                                                     "along_range": [0.3, 0.7]}})
+    assert from_json.placement.along_segment == (("LTHI", "left_hip", "left_knee"),)
+    assert from_json.placement.along_range == (0.3, 0.7)
+
+
+def test_cpu_points_wide_config_turns_the_placement_on():
+    from training.configs import load_config
+    from training.sources import synth_config_for
+
+    cfg = load_config("cpu_points_wide")
+    synth = synth_config_for(cfg, cfg.source.preset, 64)
+    assert synth.placement.enabled and synth.placement.prob == 0.8 and synth.placement.along_range == (0.25, 0.75)
+    assert synth.placement.along_segment == CMU_ALONG_SEGMENT and synth.placement.missing_prob == 0.1
+    plain = load_config("cpu_points")
+    assert not synth_config_for(plain, plain.source.preset, 64).placement.enabled

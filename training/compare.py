@@ -5,6 +5,7 @@ same way, one Markdown table and one curve plot.
         --entry "UNet 30 CPU-min=RUN_UNET/cpu_30min.pt" --entry "points 100 CPU-min=RUN_PTS/last.pt" \\
         --bench common/paper=VAL_PAPER --bench tail/paper=TAIL_PAPER ... \\
         [--take ../shared/data/c3d/01_01.c3d] [--frames 0:1200] [--curve NAME=RUN_DIR ...]
+        [--real-takes] [--real-take T.c3d ...]
 
 Per entry: ``training.evaluate`` on every benchset (joint RMSE, PCK3, marker labeling accuracy),
 latency at batch 1 and 64 through the run-time ``LandmarkModel`` (``core.bench``), and, with
@@ -13,6 +14,11 @@ RMSE and labeling F1, plus the landmark model alone on the take's opening calibr
 Writes ``DIR/compare.json``, ``DIR/compare.md`` and, with ``--curve``, ``DIR/curves.png``
 (validation joint RMSE against CPU-minutes from each run's ``val_log.csv``). An entry that is
 already exported (``.onnx``) is evaluated as it is.
+
+``--real-takes`` (every shared CMU-set take) / ``--real-take`` (repeatable): the network alone on
+each real take, per limb (``training.evaluate.real_take_report``: markers on their own points,
+legs / arms / feet swapped, half turn, mirrored). Issue 23: a candidate is judged on these before
+the synthetic figures, so their table comes first in ``compare.md``.
 """
 
 from __future__ import annotations
@@ -42,11 +48,16 @@ def export_entry(checkpoint: Path, out: Path) -> Path:
 
 
 def measure(name: str, model_path: Path, benches: dict[str, str], take: str | None, frames: str | None,
-            out: Path, threads: int) -> dict:
+            out: Path, threads: int, real_takes=()) -> dict:
     from noisetail_addon.core.bench import run_bench
-    from training.evaluate import evaluate
+    from training.evaluate import evaluate, real_take_report
 
-    row: dict = {"name": name, "model": str(model_path), "benches": {}}
+    row: dict = {"name": name, "model": str(model_path), "benches": {}, "real_takes": {}}
+    for real in real_takes:
+        report = real_take_report(model_path, real)
+        row["real_takes"][Path(real).name] = report
+        print(f"  {name} / {Path(real).name} (network alone): markers on own {_mm(report['markers_on_own_pct'])} %, "
+              f"legs swapped {_mm(report['swaps_pct']['legs_swapped'])} %", flush=True)
     for bench_name, bench_dir in benches.items():
         report = evaluate(model_path, bench_dir, threads=threads, latency_frames=0)
         row["benches"][bench_name] = {
@@ -91,9 +102,19 @@ def _mm(value) -> str:
     return "–" if value is None else f"{value:.1f}"
 
 
+def real_takes_markdown(rows: list[dict]) -> str:
+    """One table per entry of the network alone on the real takes (empty without real takes)."""
+    from training.evaluate import real_takes_table
+
+    parts = [f"**{row['name']}**, the network alone on real takes:\n\n{real_takes_table(row['real_takes'])}\n"
+             for row in rows if row.get("real_takes")]
+    return "\n".join(parts)
+
+
 def markdown(rows: list[dict]) -> str:
     bench_names = list(rows[0]["benches"]) if rows else []
-    lines = []
+    real = real_takes_markdown(rows)
+    lines = [real] if real else []
     head = ["model"] + [f"{b} joint RMSE / PCK3 / label acc" for b in bench_names]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
@@ -161,8 +182,16 @@ def main(argv=None) -> int:
     parser.add_argument("--curve", action="append", default=[], help="NAME=RUN_DIR (its val_log.csv)")
     parser.add_argument("--take", default=None, help="a labeled real recording to solve blind")
     parser.add_argument("--frames", default=None, help="frame range of the take (start:stop); all by default")
+    parser.add_argument("--real-takes", action="store_true", help="every shared CMU-set real take: the network alone")
+    parser.add_argument("--real-take", action="append", default=[], help="a labeled real take: the network alone")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
+    from training.evaluate import shared_real_takes
+
+    real_takes = [Path(t) for t in args.real_take] + (shared_real_takes() if args.real_takes else [])
+    missing = [str(t) for t in real_takes if not t.exists()]
+    if missing or (args.real_takes and not shared_real_takes()):
+        raise SystemExit(f"--real-take(s): not found: {', '.join(missing) or 'no shared .c3d take'}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     entries, benches = _pairs(args.entry, "entry"), _pairs(args.bench, "bench")
@@ -170,7 +199,7 @@ def main(argv=None) -> int:
     for name, checkpoint in entries.items():
         print(f"{name}: {checkpoint}", flush=True)
         model = export_entry(Path(checkpoint), out / f"{_slug(name)}.onnx")
-        rows.append(measure(name, model, benches, args.take, args.frames, out, args.threads))
+        rows.append(measure(name, model, benches, args.take, args.frames, out, args.threads, real_takes))
         (out / "compare.json").write_text(json.dumps(rows, indent=1) + "\n")
     (out / "compare.md").write_text(markdown(rows))
     print(markdown(rows))

@@ -1,7 +1,8 @@
-"""Evaluate an ONNX landmark model on a benchmark set.
+"""Evaluate an ONNX landmark model on a benchmark set, and on real labeled takes.
 
     python -m training.evaluate --model M.onnx --bench DIR [--json out.json] [--threads 2] [--batch 64]
                                 [--frames N] [--latency-frames 100]
+    python -m training.evaluate --model M.onnx --real-takes [--take T.c3d ...] [--json out.json]
 
 ``DIR`` is any directory written by ``python -m training.data benchset`` (``bench.json`` + shards of
 input clouds and ground-truth landmarks). The model runs through the run-time path
@@ -16,6 +17,13 @@ batch1_median, batch1_p99, threads}, ``sigma`` (how well the predicted spread ra
 ``labeling`` (``training.metrics.labeling_metrics``: the share of real marker points the predicted
 markers label right, ghosts labeled, and for a point model its own assignment's accuracy),
 ``model``, ``bench``, ``preset``.
+
+Real takes (issue 23: a candidate model is judged on these first): ``--take`` (repeatable) or
+``--real-takes`` (every CMU-set take of the shared data, ``shared_real_takes``) runs the network
+alone on each (labels stripped, points shuffled, no tracking) and scores it per limb
+(``noisetail_addon.core.infer.real_check``): the share of frames whose markers all land on their own
+recorded points (within 30 mm), per limb, and the swap rates (legs, arms, feet swapped; turned
+half a turn; mirrored). JSON: ``real_takes`` -> {take name: report}.
 """
 
 from __future__ import annotations
@@ -29,6 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from noisetail_addon.core.infer import LandmarkModel
+from noisetail_addon.core.infer.real_check import (
+    LANDING_RADIUS_M, LIMBS, limb_groups, limb_report, with_asymmetry_heights_swapped,
+)
 from training.metrics import format_table, labeling_metrics, landmark_errors_mm, landmark_metrics
 
 
@@ -118,17 +129,122 @@ def evaluate(model_path: str | Path, bench_dir: str | Path, threads: int = 2, ba
     return report
 
 
+# The shared real takes with the CMU 41-marker set: CMU subject 1 (the layout was made on it),
+# CMU subject 2 and another lab (HDM05; test data only, never trained on).
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED_TAKE_FOLDERS = ("c3d", "c3d-subjects")
+
+
+def shared_real_takes(root: str | Path = SHARED_DATA) -> list[Path]:
+    """Every .c3d take in the shared folders of CMU-set takes (empty where the data is absent)."""
+    return sorted(p for folder in SHARED_TAKE_FOLDERS for p in (Path(root) / folder).glob("*.c3d"))
+
+
+def real_take_report(model, take, layout=None, body=None, frames=None, seed: int = 0,
+                     radius: float = LANDING_RADIUS_M, swap_heights: bool = False) -> dict:
+    """The landmark model alone on a labeled take (path or ``MarkerTake``; ``model`` a path or a
+    ``LandmarkModel``): labels stripped, each frame's points shuffled (``core.evaluate_real``), one
+    batched ``predict``, then ``real_check.limb_report`` against the take's labels, plus the
+    markers' median error (mm). ``frames``: a "start:stop" range or None (all). ``swap_heights``:
+    first move the asymmetry markers to the other side's heights
+    (``real_check.with_asymmetry_heights_swapped``; the labels the network is scored on move too)."""
+    import warnings
+
+    from noisetail_addon.core.evaluate_real import unlabeled_take
+    from noisetail_addon.core.io import read_take
+    from noisetail_addon.core.io.take import MarkerTake
+    from noisetail_addon.core.layouts import LayoutLandmarks
+    from noisetail_addon.core.layouts.matching import match_markers
+    from noisetail_addon.core.solve.inputs import frame_slice, resolve_body, resolve_layout
+    from noisetail_addon.core.track.seed import half_turn_partners
+
+    model = model if isinstance(model, LandmarkModel) else LandmarkModel(model, threads=2)
+    name = str(take) if not isinstance(take, MarkerTake) else str(take.source_path or "take")
+    if not isinstance(take, MarkerTake):
+        with warnings.catch_warnings():  # a take without POINT:Y_SCREEN says so once; the report names it
+            warnings.simplefilter("ignore")
+            take = read_take(take)
+    span = frame_slice(frames, take.num_frames)
+    if span != slice(0, take.num_frames):
+        take = take.subset(span)
+    body = resolve_body(body)
+    layout = resolve_layout(layout, body, model)
+    truth = match_markers(layout, take)
+    if swap_heights:
+        truth = with_asymmetry_heights_swapped(truth, layout.marker_labels)
+    if not np.isfinite(truth).any():
+        raise ValueError(f"{name}: no marker of layout '{layout.name}' is labeled in the take, so the network "
+                         f"cannot be scored on it")
+    cloud, _ = unlabeled_take(take, truth, [np.zeros((0, 3))] * take.num_frames, np.random.default_rng(seed))
+    predicted = model.predict(cloud.points).positions[:, :layout.num_markers]
+    rest = LayoutLandmarks(body, layout)().reshape(-1, 3)[:layout.num_markers]
+    groups = limb_groups(layout.marker_labels, half_turn_partners(rest, layout.num_markers))
+    report = limb_report(predicted, truth, groups, radius)
+    error = np.linalg.norm(predicted - truth, axis=-1)
+    error = error[np.isfinite(error)]
+    report.update(take=name, layout=layout.name, model=str(model.path), asymmetry_heights_swapped=swap_heights,
+                  median_error_mm=float(np.median(error) * 1e3) if error.size else None)
+    return report
+
+
+def real_takes_table(reports: dict[str, dict]) -> str:
+    """Markdown: per take, the markers on their own points, each limb's frames all right, swap rates."""
+    swaps = ("legs_swapped", "arms_swapped", "feet_swapped", "half_turn", "mirrored")
+    fmt = lambda v: "–" if v is None else f"{v:.1f}"  # noqa: E731
+    head = (["take", "frames", "median mm", "markers on own %"] + [f"{limb} %" for limb in LIMBS]
+            + [f"{s} %" for s in swaps])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in reports.items():
+        cells = [Path(name).name, str(r["frames"]), fmt(r["median_error_mm"]), fmt(r["markers_on_own_pct"])]
+        cells += [fmt(r["limbs"][limb]["on_own_pct"]) for limb in LIMBS]
+        cells += [fmt(r["swaps_pct"][s]) for s in swaps]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.splitlines()[0])
     parser.add_argument("--model", required=True, help="ONNX model (training.export)")
-    parser.add_argument("--bench", required=True, help="benchset directory (training.data benchset)")
+    parser.add_argument("--bench", default=None, help="benchset directory (training.data benchset)")
+    parser.add_argument("--take", action="append", default=[], help="a labeled real take: the network alone, per limb")
+    parser.add_argument("--real-takes", action="store_true", help="every shared CMU-set real take (../shared/data)")
+    parser.add_argument("--take-swapped", action="append", default=[], metavar="TAKE",
+                        help="a labeled real take with its asymmetry markers moved to the other side's heights "
+                             "(issue 23's test); its row is named 'TAKE, heights swapped'")
     parser.add_argument("--json", default=None, help="write the report here")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--frames", type=int, default=None, help="only the first N frames")
     parser.add_argument("--latency-frames", type=int, default=100, help="frames timed one by one")
     args = parser.parse_args(argv)
+    takes = [Path(t) for t in args.take] + (shared_real_takes() if args.real_takes else [])
+    swapped = [Path(t) for t in args.take_swapped]
+    if args.bench is None and not takes and not swapped:
+        parser.error("give --bench DIR, --take TAKE, --take-swapped TAKE or --real-takes")
+    if args.real_takes and not shared_real_takes():
+        parser.error(f"--real-takes: no .c3d take under {SHARED_DATA} ({', '.join(SHARED_TAKE_FOLDERS)})")
+    for take in takes + swapped:
+        if not take.exists():
+            parser.error(f"--take: {take} does not exist")
+
+    def real_reports() -> dict:
+        model = LandmarkModel(args.model, threads=args.threads, batch_size=args.batch)
+        reports = {str(t): real_take_report(model, t) for t in takes}
+        reports.update({f"{t}, heights swapped": real_take_report(model, t, swap_heights=True) for t in swapped})
+        return reports
+
+    if args.bench is None:
+        reports = real_reports()
+        print(f"{Path(args.model).name}, the network alone on real takes (markers within "
+              f"{LANDING_RADIUS_M * 1e3:.0f} mm of their own recorded point):")
+        print(real_takes_table(reports))
+        if args.json:
+            Path(args.json).write_text(json.dumps({"model": args.model, "real_takes": reports}, indent=1) + "\n")
+            print(f"wrote {args.json}")
+        return 0
     report = evaluate(args.model, args.bench, args.threads, args.batch, args.frames, args.latency_frames)
+    if takes or swapped:
+        report["real_takes"] = real_reports()
     title = (f"{Path(args.model).name} on {args.bench} ({report['preset']}, {report['frames']} frames, "
              f"{report['landmarks']['shared']} landmarks)")
     print(format_table(report, title))
@@ -145,6 +261,8 @@ def main(argv=None) -> int:
         s = report["sigma"]
         print(f"sigma: Spearman(sigma, error) {s['spearman']:.2f}; median error {s['median_error_confident_half_mm']:.1f} mm "
               f"(confident half) vs {s['median_error_uncertain_half_mm']:.1f} mm (uncertain half)")
+    if report.get("real_takes"):
+        print(real_takes_table(report["real_takes"]))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
         print(f"wrote {args.json}")

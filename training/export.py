@@ -255,6 +255,9 @@ def training_summary(ckpt: dict, warm_started_from: list[tuple[str, dict]] | Non
     source = ckpt.get("config", {}).get("source", {})
     record.setdefault("calibration_share", source.get("calibration_share", 0.0))
     record.setdefault("source_kind", source.get("kind", "synth"))
+    placement = source.get("synth", {}).get("placement") or {}
+    if placement.get("prob", 0) > 0:
+        record.setdefault("placement", placement)
     if record["source_kind"] == "balanced":
         record.setdefault("balance", {k: source.get("balance", {}).get(k) for k in ("weights", "oversample_share", "method")})
     if warm_started_from:
@@ -309,6 +312,40 @@ def balance_text(balance: dict | None) -> str:
     return ("; balanced regression: " + ", ".join(parts)) if parts else "; balanced source without weights or oversampling"
 
 
+def placement_text(placement: dict | None) -> str:
+    """The synthesis row's note on wide per-subject marker placement (``training/synth/placement.py``)."""
+    if not placement:
+        return ""
+    from training.synth.config import PlacementConfig
+
+    cfg = PlacementConfig(**{k: v for k, v in placement.items() if k in PlacementConfig.__dataclass_fields__})
+    moved = "/".join(entry[0] for entry in cfg.along_segment)
+    text = (f"; wide per-subject marker placement in {100 * cfg.prob:.0f} % of samples: every marker slid in the "
+            f"skin's tangent plane (N(0, {100 * cfg.skin_offset_sigma:.1f} cm) per axis, at most "
+            f"{100 * cfg.skin_offset_max:.0f} cm, independently per side), {moved} at a fraction "
+            f"U({cfg.along_range[0]:g}, {cfg.along_range[1]:g}) of their segment drawn per side")
+    if cfg.missing_prob:
+        text += f", each missing from the input with p = {cfg.missing_prob:g}"
+    return text
+
+
+def real_takes_section(real_takes: dict | None) -> str:
+    """The card's section on real takes (``training.evaluate --real-takes --json``), or empty."""
+    if not real_takes:
+        return ""
+    from training.evaluate import real_takes_table
+
+    radius = next(iter(real_takes.values())).get("radius_mm")
+    return ("## Real takes (the network alone)\n\n"
+            "Labels stripped and each frame's points shuffled, no tracking (`python -m training.evaluate "
+            "--model M.onnx --real-takes`). Per limb: the share of frames in which every recorded marker of the "
+            f"limb lands on its own recorded point (nearest within {radius:.0f} mm); swap rates: the share of frames in "
+            "which most of a limb pair's markers land on the other side's limb, or most of the torso's markers on "
+            "their mirror (mirrored) or half-turn (seen from behind) partner "
+            "(`noisetail_addon/core/infer/real_check.py`).\n\n"
+            f"{real_takes_table(real_takes)}\n\n")
+
+
 def warm_start_row(summary: dict) -> str:
     warm = summary.get("warm_start")
     if not warm:
@@ -337,6 +374,8 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-json", action="append", default=[],
                         help="training.evaluate report(s) to put in the card (one per noise preset)")
     parser.add_argument("--bench-json", default=None, help="noisetail_addon bench report for the card")
+    parser.add_argument("--real-json", action="append", default=[],
+                        help="training.evaluate --real-takes report(s) for the card (the network alone on real takes)")
     parser.add_argument("--no-check", action="store_true", help="skip the torch vs ONNX Runtime parity check")
     parser.add_argument("--warm-started-from", action="append", default=[], metavar="CKPT",
                         help="the checkpoint this run's weights started from (training.ablate --init), for the "
@@ -356,8 +395,11 @@ def main(argv=None) -> int:
     if args.card:
         evals = [json.loads(Path(p).read_text()) for p in args.eval_json]
         bench = json.loads(Path(args.bench_json).read_text()) if args.bench_json else None
+        real = {}
+        for path in args.real_json:
+            real.update(json.loads(Path(path).read_text())["real_takes"])
         write_model_card(args.card, net.spec, summary, model_file=out.name, evaluations=evals, bench=bench,
-                         opset=args.opset)
+                         opset=args.opset, real_takes=real)
         print(f"wrote {args.card}")
     return 0
 
@@ -441,8 +483,11 @@ def corpus_credits(corpus) -> str:
 
 
 def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, evaluations: list[dict] | None = None,
-                     bench: dict | None = None, opset: int = DEFAULT_OPSET, quantization: str = "none") -> Path:
-    """Fill ``assets/models/MODEL_CARD_TEMPLATE.md`` from a checkpoint summary and evaluation reports."""
+                     bench: dict | None = None, opset: int = DEFAULT_OPSET, quantization: str = "none",
+                     real_takes: dict | None = None) -> Path:
+    """Fill ``assets/models/MODEL_CARD_TEMPLATE.md`` from a checkpoint summary and evaluation reports;
+    ``real_takes`` ({take: ``training.evaluate.real_take_report``}) adds a section before the
+    synthetic validation (issue 23: a model is judged on real takes first)."""
     from string import Template
 
     cfg = spec.config
@@ -471,10 +516,13 @@ def write_model_card(path, spec: ModelSpec, summary: dict, model_file: str, eval
                         if summary.get("calibration_share") else ""),
         "machine": summary.get("machine"), "val_set": summary.get("val_set"),
         "selection": selection_text(summary), "warm_start_row": warm_start_row(summary),
-        "balance": balance_text(summary.get("balance")),
+        "balance": balance_text(summary.get("balance")) + placement_text(summary.get("placement")),
         "metrics_table": _metrics_table(evaluations or []), "speed": speed,
     }
     text = Template(CARD_TEMPLATE.read_text()).safe_substitute(values)
+    real = real_takes_section(real_takes)
+    if real:  # the template stays as it is, so the cards without real takes regenerate identically
+        text = text.replace("## Validation\n", real + "## Validation\n", 1)
     Path(path).write_text(text)
     return Path(path)
 

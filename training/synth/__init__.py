@@ -7,7 +7,7 @@ corrupted marker clouds, their two depth-map views and heatmap targets. See ``RE
 """
 
 from .config import (  # noqa: F401
-    PRESET_NAMES, AugmentConfig, CorruptionConfig, LayoutRandomizationConfig, SynthConfig, preset,
+    PRESET_NAMES, AugmentConfig, CorruptionConfig, LayoutRandomizationConfig, PlacementConfig, SynthConfig, preset,
 )
 from .motion import MotionFrames, MotionSource, RandomPoseSource  # noqa: F401
 from .synth import GHOST_LABEL, PAD_LABEL, SynthBatch, Synthesizer  # noqa: F401

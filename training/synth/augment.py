@@ -29,30 +29,22 @@ import math
 
 import torch
 
+from noisetail_addon.core.infer.real_check import mirror_partners
+
 from .config import AugmentConfig
 from .lbs_torch import axis_angle_to_quaternion, quaternion_multiply, quaternion_to_axis_angle, yaw_matrix
 
 # Reflection x -> -x applied to axis-angle vectors: (a, b, c) -> (a, -b, -c).
 MIRROR_AXIS_ANGLE = (1.0, -1.0, -1.0)
 MIRROR_POINT = (-1.0, 1.0, 1.0)
-SIDE_PREFIXES = (("left_", "right_"), ("Left", "Right"), ("L", "R"))
 
 
 def mirror_label_permutation(labels) -> list[int]:
     """Index of each label's mirror partner (itself if it has none): joints ``left_*``/``right_*``,
     markers ``L*``/``R*`` by name (LFHD <-> RFHD). A label is paired only if its partner exists,
-    so an unpaired side marker (e.g. RBAC without LBAC) maps to itself."""
-    labels = list(labels)
-    where = {label: i for i, label in enumerate(labels)}
-    return [_partner(label, where, i) for i, label in enumerate(labels)]
-
-
-def _partner(label: str, where: dict, own: int) -> int:
-    for left, right in SIDE_PREFIXES:  # longest prefixes first: "Left..." is not "L" + "eft..."
-        for mine, other in ((left, right), (right, left)):
-            if label.startswith(mine) and other + label[len(mine):] in where:
-                return where[other + label[len(mine):]]
-    return own
+    so an unpaired side marker (e.g. RBAC without LBAC) maps to itself. The rule is
+    ``core.infer.real_check.mirror_partners`` (the real-take metrics pair labels the same way)."""
+    return [int(i) for i in mirror_partners(labels)]
 
 
 def mirror_points(points: torch.Tensor, perm) -> torch.Tensor:

@@ -78,11 +78,56 @@ class LayoutRandomizationConfig:
     canonical_share: float = 0.0
 
 
+# The asymmetry markers of the CMU set and the segment each sits on (marker, from joint, to joint):
+# the position along the segment is 0 at the first joint and 1 at the second. Labs place these at
+# other heights than the layout's, either side higher (issue 23's table: 0.26-0.72 measured).
+CMU_ALONG_SEGMENT = (("LTHI", "left_hip", "left_knee"), ("RTHI", "right_hip", "right_knee"),
+                     ("LSHN", "left_knee", "left_ankle"), ("RSHN", "right_knee", "right_ankle"),
+                     ("LFRM", "left_elbow", "left_wrist"), ("RFRM", "right_elbow", "right_wrist"))
+
+
+@dataclass
+class PlacementConfig:
+    """Per-sample marker placement as wide as real subjects (``training/synth/placement.py``):
+    with probability ``prob`` a sample's markers (inputs and targets alike: they are where this
+    subject wears them) are placed anew, each marker independently (no left/right mirroring).
+    Off by default (prob 0 draws nothing, so earlier streams stay bit for bit)."""
+
+    prob: float = 0.0
+    # Every marker slides in the skin's tangent plane by N(0, sigma^2) per axis (metres), clamped
+    # to ``skin_offset_max``: real placement differs by a few centimetres between sessions (ours).
+    skin_offset_sigma: float = 0.015
+    skin_offset_max: float = 0.04
+    # Markers placed anew along their segment, at a position drawn U(along_range) per marker.
+    along_segment: tuple = CMU_ALONG_SEGMENT
+    along_range: tuple[float, float] = (0.25, 0.75)
+    # Each along-segment marker is missing from the input with this probability (its target stays).
+    missing_prob: float = 0.0
+
+    def __post_init__(self):
+        self.along_segment = tuple(tuple(entry) for entry in self.along_segment)  # JSON gives lists
+        self.along_range = tuple(self.along_range)
+        for entry in self.along_segment:
+            if len(entry) != 3:
+                raise ValueError(f"placement.along_segment: {list(entry)} is not [marker, from_joint, to_joint]")
+        low, high = self.along_range
+        if not 0.0 <= low <= high <= 1.0:
+            raise ValueError(f"placement.along_range: {list(self.along_range)} is not 0 <= low <= high <= 1")
+        for name in ("prob", "missing_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"placement.{name}: {getattr(self, name)} is not a probability")
+
+    @property
+    def enabled(self) -> bool:
+        return self.prob > 0
+
+
 @dataclass
 class SynthConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     corruption: CorruptionConfig = field(default_factory=CorruptionConfig)
     layout_randomization: LayoutRandomizationConfig = field(default_factory=LayoutRandomizationConfig)
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     heatmap_sigma: float | None = None  # pixels; None: HEATMAP_SIGMA_FRACTION * resolution, >= 1 px
     # False: no depth views and no target heatmaps (a point model reads the cloud; the batch's
@@ -109,6 +154,7 @@ class SynthConfig:
         return cls(augment=build(AugmentConfig, data.get("augment", {})),
                    corruption=build(CorruptionConfig, data.get("corruption", {})),
                    layout_randomization=build(LayoutRandomizationConfig, data.get("layout_randomization", {})),
+                   placement=build(PlacementConfig, data.get("placement", {})),
                    render=build(RenderConfig, data.get("render", {})),
                    heatmap_sigma=data.get("heatmap_sigma"), render_views=bool(data.get("render_views", True)))
 

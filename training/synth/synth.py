@@ -31,6 +31,7 @@ from .config import SynthConfig
 from .corrupt import corrupt
 from .lbs_torch import TorchSkinner, markers_on_skin
 from .motion import MotionFrames, RandomPoseSource
+from .placement import WidePlacement
 from .render_torch import (
     DepthRenderer, gaussian_profiles, heatmaps_from_profiles, normalization_params, normalize, uv_to_pixels,
     view_coordinates,
@@ -82,6 +83,8 @@ class SynthBatch:
     landmark_labels: list[str]
     input_labels: list[str]
     num_markers: int  # landmarks [0, num_markers) are the layout's markers, the rest its joints
+    # (B,) bool: the sample's markers were placed anew (``config.placement``); None when that is off
+    placed: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -170,6 +173,13 @@ class Synthesizer:
         else:
             self.input_layout, self.placement = self.layout, None
             input_vertices = layout.vertex_ids
+        self.wide = None
+        if self.config.placement.enabled:
+            if randomization.enabled:
+                raise ValueError("placement (wide per-subject marker placement) and layout_randomization are "
+                                 "two ways to move the input markers: enable one of them")
+            self.wide = WidePlacement(body, layout, self.config.placement, self.device)
+            input_vertices = np.concatenate([layout.vertex_ids, self.wide.query_vertices])
         query, inverse = np.unique(np.concatenate([layout.vertex_ids, input_vertices]), return_inverse=True)
         self.skinner = TorchSkinner(body, query, self.device)
         as_long = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.long, device=self.device)  # noqa: E731
@@ -184,6 +194,8 @@ class Synthesizer:
             self.candidate_slots = as_long(inverse[num_target:].reshape(self.placement.candidates.shape))
             self.candidate_counts = as_long(self.placement.counts)
             self.canonical_slots = as_long(self._canonical_slots()) if randomization.canonical_share > 0 else None
+        if self.wide is not None:
+            self.wide.bind(lambda ids: np.searchsorted(query, ids), self.target_slots, self.target_offsets)
         self.joint_ids = as_long([body.joint_index(n) for n in layout.joints])
         self.joint_perm = mirror_label_permutation(body.joint_names)
         self.renderer = DepthRenderer(self.config.render, self.device)
@@ -213,15 +225,22 @@ class Synthesizer:
             pose, trans, flipped, yaw = augment_pose(pose, trans, pelvis_rest, config.augment, self.joint_perm,
                                                      self.gen)
         with timer("lbs"):
-            need_rot = self.target_offsets is not None or self.input_offsets is not None
+            need_rot = self.target_offsets is not None or self.input_offsets is not None or self.wide is not None
             joints, verts, normals, rot = self.skinner.forward(betas, pose, trans, blended_rotations=need_rot)
-            pick = lambda t, slots: None if t is None else t[:, slots]  # noqa: E731
-            slots = self.target_slots
-            markers = markers_on_skin(verts[:, slots], normals[:, slots], self.target_distances,
-                                      self.target_offsets, pick(rot, slots))
+            placed = None
+            if self.wide is None:
+                pick = lambda t, slots: None if t is None else t[:, slots]  # noqa: E731
+                slots = self.target_slots
+                markers = markers_on_skin(verts[:, slots], normals[:, slots], self.target_distances,
+                                          self.target_offsets, pick(rot, slots))
+                present = torch.ones(markers.shape[:2], dtype=torch.bool, device=dev)
+            else:  # this subject's own placement: inputs and targets are its markers
+                slots, offsets, present, placed = self.wide.draw(len(betas), self.gen)
+                take = lambda t: t[torch.arange(len(betas), device=dev)[:, None], slots]  # noqa: E731
+                markers = markers_on_skin(take(verts), take(normals), self.target_distances, offsets, take(rot))
             targets_world = torch.cat([markers, joints[:, self.joint_ids]], dim=1)
             if self.placement is None:
-                inputs, present = markers, torch.ones(markers.shape[:2], dtype=torch.bool, device=dev)
+                inputs = markers
             else:
                 inputs, present = self._randomized_inputs(verts, normals, rot)
                 inputs, present = self._canonical_rows(inputs, present, markers)
@@ -255,7 +274,7 @@ class Synthesizer:
             trans=trans, flipped=flipped, shape_augmented=shape_augmented, yaw=yaw, occluded=bad.occluded,
             ghosts=bad.ghost_count, shifted=bad.shifted, clip=long(frames.clip), frame=long(frames.frame),
             weights=_frame_weights(frames, batch, dev), landmark_labels=list(self.landmark_labels),
-            input_labels=list(self.input_labels), num_markers=self.layout.num_markers)
+            input_labels=list(self.input_labels), num_markers=self.layout.num_markers, placed=placed)
 
     # ------------------------------------------------------------------------------------ helpers
     def _randomized_inputs(self, verts, normals, rot):
