@@ -166,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .core.sensors.cli import add_sensors_parser
 
     add_sensors_parser(commands)
+    from .core.batch import add_batch_parser
+
+    add_batch_parser(commands)
     return parser
 
 
