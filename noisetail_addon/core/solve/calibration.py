@@ -61,8 +61,11 @@ def calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout
     labeled_take = MarkerTake(points=labeled, fps=take.fps, valid=confident, labels=layout.marker_labels,
                               source_path=take.source_path or "take", first_frame=take.first_frame)
     try:
-        result = calibrate_layout(body, layout, labeled_take, options,
-                                  init=(tracked.rot, tracked.trans, tracked.betas))
+        # Cold, not from the tracked bodies (``init``): warm-started, CMU 01_01's calibration ended
+        # worse than it began (marker RMSE 7.5 -> 7.7 mm; RSHO and RSHN 40-46 mm off; blind
+        # 13.7 mm, cold 12.4 mm) -- the tracking fit's shape and poses are a poorer start for the
+        # placement step than its own rigid alignment.
+        result = calibrate_layout(body, layout, labeled_take, options)
     except ValueError as exc:
         return None, {"skipped": f"the placement step failed on {int(confident.sum())} confident frames: {exc}"}
     calibrated, relabeled = relabel_swapped_placements(body, layout, result.layout, result.betas)

@@ -36,7 +36,14 @@ def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: 
     chunk = tracker.options.chunk
     count = len(idx)
     names = [name for name in tracker.relabelings if init is None or name in tracker.reacquire_relabelings]
+    # The network's self-check (core.infer.selfcheck): a relabeling that swaps a limb pair is tried
+    # only on frames whose landmarks put that pair on the wrong sides of the body (or cross it);
+    # where the network's limbs sit on their own sides it is trusted (HDM05, another lab: trying
+    # every swap everywhere let a wrong one win stretches of the take and the calibration learn it).
+    flagged = relabeling_flags(tracker, network_targets, names)
+    names = [name for name in names if flagged[name].any()]
     maps = [tracker.relabelings[name] for name in names]
+    allowed = np.concatenate([np.ones((len(SEED_STARTS), count), dtype=bool)] + [flagged[n][None] for n in names])
     names = list(SEED_STARTS) + names
     num_hypotheses = len(names)
     hypotheses = Frames(num_hypotheses * count, tracker.num_markers, tracker.num_landmarks, frames.rot.shape[1])
@@ -73,7 +80,10 @@ def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: 
         tracker.fit_assigned(all_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), tracker.refit)
         gates = tracker.body_gate(hypotheses.sigma)
     hypotheses.hypothesis[:] = np.repeat(np.array(names, dtype=object), count)
-    score = seed_score(tracker, hypotheses).reshape(num_hypotheses, count)
+    # A relabeling overrules the network's own labels only by a clear margin: on a subject the
+    # network reads right its swaps explain the points about as well (HDM05: within a marker).
+    margin = np.array([0.0 if name in SEED_STARTS else RELABEL_MARGIN for name in names])[:, None]
+    score = np.where(allowed, seed_score(tracker, hypotheses).reshape(num_hypotheses, count) - margin, -np.inf)
     pick = np.argmax(score, axis=0) * count + np.arange(count)
     frames.copy_rows(hypotheses, idx, pick)
 
@@ -111,6 +121,30 @@ def seed_score(tracker, frames: Frames, idx=slice(None)) -> np.ndarray:
 
 
 SEED_STARTS = ("own", "turned", "rest")  # the hypotheses besides the relabelings, in seed_frames' order
+# The limb pair of the network's self-check that gates each relabeling; the half turns of the whole
+# body and of the upper body are always tried (they turn the torso the check reads its facing from).
+RELABELING_CHECK = {"lower_half_turn": "legs", "legs_swapped": "legs", "feet_swapped": "feet",
+                    "arms_swapped": "arms"}
+# What a relabeled start must score above the network's own starts to win (explained markers).
+RELABEL_MARGIN = 1.0
+# A limb pair is flagged where the check's ambiguity reaches this: its limbs cross (0.5) or sit on
+# the wrong sides of the body (towards 1).
+AMBIGUOUS = 0.5
+
+
+def relabeling_flags(tracker, network_targets: np.ndarray, names) -> dict[str, np.ndarray]:
+    """For each relabeling in ``names`` a (B,) bool: the frames it is tried on."""
+    count = len(network_targets)
+    check = getattr(tracker, "side_check", None)
+    ambiguity = None if check is None else check.ambiguity(network_targets)
+    flags = {}
+    for name in names:
+        pair = RELABELING_CHECK.get(name)
+        if ambiguity is None or pair is None or pair not in ambiguity:
+            flags[name] = np.ones(count, dtype=bool)
+        else:
+            flags[name] = ambiguity[pair] >= AMBIGUOUS
+    return flags
 
 
 def half_turn_partners(rest_landmarks: np.ndarray, num_markers: int, members=None) -> np.ndarray:

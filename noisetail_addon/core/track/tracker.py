@@ -152,6 +152,7 @@ class Tracker:
         # Those a re-acquisition tries (seed_frames with a start pose): all until the take's
         # seeds say which the network needs (seed_lanes).
         self.reacquire_relabelings = set(self.relabelings) - {"half_turn"}
+        self.side_check = _side_check(fitter.fl.layout, rest[:self.num_markers])
 
     # ------------------------------------------------------------------ pieces
     def targets_from(self, points: np.ndarray, assign: np.ndarray) -> np.ndarray:
@@ -423,6 +424,17 @@ def start_state(points, frames: "Frames", rows, offset_smoothing: float = 1.0) -
     nan = np.full_like(observed, np.nan)
     return TrackState(observed, nan.copy(), frames.body[rows].copy(), nan.copy(), observed - frames.body[rows],
                       frames.rot[rows].copy(), frames.trans[rows].copy(), frames.sigma[rows].copy(), offset_smoothing)
+
+
+def _side_check(layout, rest_markers: np.ndarray):
+    """The network's left/right self-check for ``layout`` (core.infer.selfcheck), or None for a
+    layout it cannot read a torso frame from (then every relabeling is tried)."""
+    from ..infer.selfcheck import LimbSideCheck
+
+    try:
+        return LimbSideCheck(layout.landmark_labels, layout.num_markers, rest_markers)
+    except ValueError:
+        return None
 
 
 def needs_network(tracker: Tracker, out: Frames, typical: int) -> np.ndarray:
