@@ -273,3 +273,30 @@ def test_the_jobqueue_example_config_builds_a_job_script(kind, directive):
     assert "/shared/noisetail/.venv/bin/python -m distributed.cli.dask_worker" in script
     assert "--nworkers 16" in script and "--nthreads 1" in script and "--lifetime 7h50m" in script
     assert cluster.scheduler_address.split(":")[-1] in script  # the workers find this scheduler
+
+
+ACCAD_BVH = Path(__file__).resolve().parents[2] / "shared" / "data" / "bvh-extra" / "accad_female1" / "Female1_A01_Stand.bvh"
+
+
+@pytest.mark.skipif(not ACCAD_BVH.exists(), reason=f"shared data not present: {ACCAD_BVH}")
+def test_every_take_of_a_batch_is_baked_onto_the_users_rig(tmp_path):
+    """--retarget RIG: each take's .blend holds the solve and the rig animated from it (one
+    Blender-module process for the batch); a rerun with the same rig redoes nothing."""
+    bpy = pytest.importorskip("bpy")
+    shoot, out = tmp_path / "shoot", tmp_path / "out"
+    (shoot / "alice").mkdir(parents=True)
+    write_take(shoot / "alice" / "walk.npz", _example_slice(1))
+    summary = run_batch(_config(shoot, out, calibrate=False, retarget=str(ACCAD_BVH)))
+    row = _rows(summary)["alice/walk"]
+    assert row["status"] == "done", row
+    manifest = Manifest(out)
+    done = manifest.rows["alice/walk"]
+    assert done["retarget"]["rig"] and done["retarget_job"]["target"] == str(ACCAD_BVH.resolve()), done
+    blend = out / done["outputs"]["blend"]
+    assert not list(blend.parent.glob("*.blend1")) and not list(blend.parent.glob(f"*{PARTIAL_MARK}*"))
+    with bpy.data.libraries.load(str(blend)) as (source, _):
+        objects, actions = list(source.objects), list(source.actions)
+    assert done["retarget"]["rig"] in objects and len(objects) >= 2, objects
+    assert any(done["retarget"]["rig"] in name for name in actions), actions  # '<take> -> <rig>'
+    again = run_batch(_config(shoot, out, calibrate=False, retarget=str(ACCAD_BVH)))
+    assert again["solved"] == 0 and Manifest(out).rows["alice/walk"] == done

@@ -2,7 +2,8 @@
 
 Run by ``core.batch`` (``batch --blend``) in a process of its own after the solves, so that the
 Dask workers never import bpy. JOBS.json is a list of ``{"take", "solve" (the result .npz), "path"
-(the recording), "frames", "body", "blend"}``; each .blend is written under a temporary name and
+(the recording), "frames", "body", "blend", "retarget" ({"target", "preset"} or null: the
+user's rig, baked from the solve into the same .blend)}``; each .blend is written under a temporary name and
 renamed (a killed pass leaves no half file); one JSON line per job goes to stdout: ``{"take",
 "status": "ok" | "failed", "seconds", "error"}``. A job that fails does not stop the others.
 """
@@ -30,10 +31,20 @@ def write_job(job: dict) -> dict:
         take = read_take(job["path"])
     first = int(result.frames[0]) - take.first_frame  # the frames the solve had (a --frames window)
     take = take.subset(slice(first, first + len(result.frames)))
+    line = {"take": job["take"], "status": "ok"}
     with atomic_path(Path(job["blend"])) as temporary:
         write_blend(result, temporary, take=take, body=job.get("body"), layout_name=result.layout_name,
                     report=result.report)
-    return {"take": job["take"], "status": "ok", "seconds": round(time.perf_counter() - started, 3)}
+        retarget = job.get("retarget")
+        if retarget:  # the user's rig joins the take's .blend, baked from the solve just written
+            from .retarget import retarget_files
+
+            baked = retarget_files(temporary, retarget["target"], temporary, preset=retarget.get("preset"))
+            line.update(rig=baked["rig"], preset=baked["preset"])
+            backup = temporary.with_name(temporary.name + "1")  # Blender's .blend1 of the file saved over
+            backup.unlink(missing_ok=True)
+    line["seconds"] = round(time.perf_counter() - started, 3)
+    return line
 
 
 def main(argv: list[str] | None = None) -> int:

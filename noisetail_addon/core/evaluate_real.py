@@ -17,7 +17,6 @@ predicts them).
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -304,15 +303,12 @@ def add_evaluate_real_parser(subcommands):
 
 
 def run_evaluate_real_command(args) -> int:
-    from .pipeline import SolveError, SolveOptions, Progress, open_landmark_model, stage_options
+    from .pipeline import SolveOptions, Progress, stage_options
+    from .solve.cli import command_model
 
-    model = None
-    if not args.labeled:
-        try:
-            model = open_landmark_model(args.model)
-        except SolveError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+    model, failed = command_model(args)
+    if failed:
+        return 2
     progress = Progress(args.quiet)
     try:
         report = evaluate_real(args.take, model, args.labeled, args.corrupt, args.layout, args.body, args.frames,

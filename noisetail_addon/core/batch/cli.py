@@ -42,6 +42,10 @@ def add_batch_parser(subcommands):
                    "died or failed for a reason other than its input (default 2)")
     p.add_argument("--blend", action="store_true", help="also write a .blend per take, at the end, in a "
                    "Blender-module process (needs the 'blender' extra)")
+    p.add_argument("--retarget", default=None, metavar="RIG", help="also bake every take onto this rig (.blend, "
+                   ".fbx or .bvh) in its .blend (implies --blend; see blender_cli retarget)")
+    p.add_argument("--retarget-preset", default=None, help="the rig's joint -> bone preset (rigify, mixamo, ...; "
+                   "default: found from its bone names)")
     p.add_argument("--layout", default=None, help="starting layout for every subject (default: the model's)")
     p.add_argument("--model", default=None, help="landmark model .onnx (default: the shipped model)")
     p.add_argument("--body", default=None, help="body file or shipped name (default: anny24)")
@@ -70,7 +74,8 @@ def run_batch_command(args) -> int:
 
     config = BatchConfig(takes=args.takes, out=Path(args.out), scheduler=args.scheduler, workers=args.workers,
                          cluster=args.cluster, cluster_config=args.cluster_config, jobs=args.jobs,
-                         retries=args.retries, blend=args.blend, layout=args.layout, model=args.model,
+                         retries=args.retries, blend=args.blend, retarget=args.retarget,
+                         retarget_preset=args.retarget_preset, layout=args.layout, model=args.model,
                          body=args.body, frames=args.frames, labeled=args.labeled, subject=args.subject,
                          calibrate=not args.no_calibrate, calibrate_on=args.calibrate_on,
                          recalibrate=args.recalibrate, solve_options=dict(args.option),

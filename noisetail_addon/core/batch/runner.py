@@ -44,6 +44,8 @@ class BatchConfig:
     jobs: int = 1
     retries: int = 2
     blend: bool = False
+    retarget: str | None = None  # a rig file (.blend, .fbx, .bvh): every take's .blend also gets it, animated
+    retarget_preset: str | None = None  # the rig's joint -> bone preset (default: found from its bones)
     layout: str | None = None
     model: str | None = None
     body: str | None = None
@@ -217,7 +219,7 @@ class Batch:
         self.plan()
         if self.pending:
             self._run_on_dask()
-        if self.config.blend:
+        if self.config.blend or self.config.retarget:
             self._blend_pass()
         left = remove_partials(self.out / "takes")
         if left:
@@ -404,11 +406,13 @@ class Batch:
             if not row or row.get("status") != STATUS_DONE:
                 continue
             blend = output_paths(take_id)["solve"][:-len(".npz")] + ".blend"
-            if (self.out / blend).is_file() and row.get("outputs", {}).get("blend") == blend:
+            retarget = self._retarget_job()
+            outputs = row.get("outputs", {})
+            if (self.out / blend).is_file() and outputs.get("blend") == blend and row.get("retarget_job") == retarget:
                 continue
             jobs.append({"take": take_id, "solve": str(self.out / row["outputs"]["solve"]), "path": row["path"],
                          "frames": row.get("frames"), "body": self.config.body, "blend": str(self.out / blend),
-                         "relative": blend})
+                         "relative": blend, "retarget": retarget})
         if not jobs:
             return
         jobs_path = self.out / "blend_jobs.json"
@@ -428,6 +432,9 @@ class Batch:
             row = dict(self.manifest.rows[job["take"]])
             if result.get("status") == "ok":
                 row["outputs"] = {**row.get("outputs", {}), "blend": job["relative"]}
+                row["retarget_job"] = job["retarget"]  # the rig the .blend holds (None: none)
+                if result.get("rig"):
+                    row["retarget"] = {"rig": result["rig"], "preset": result.get("preset")}
                 row["timings"] = {**row.get("timings", {}), "blend_s": result.get("seconds")}
                 row.pop("blend_error", None)
             else:
@@ -439,6 +446,12 @@ class Batch:
             self.notes.append("the .blend pass failed: " + " | ".join(tail)
                               + " (the .blend needs the 'blender' extra: pip install -e \".[blender]\")")
         jobs_path.unlink(missing_ok=True)
+
+    def _retarget_job(self) -> dict | None:
+        """What the .blend pass bakes onto the user's rig (None: no rig asked for)."""
+        if not self.config.retarget:
+            return None
+        return {"target": str(Path(self.config.retarget).resolve()), "preset": self.config.retarget_preset}
 
 
 def _model_path(model: str | None) -> Path:

@@ -94,17 +94,25 @@ def stage_options(args) -> dict:
 
 
 
+def command_model(args):
+    """(the landmark model ``--model`` names, or None with ``--labeled``; True where it could not
+    be opened, the reason printed)."""
+    if args.labeled:
+        return None, False
+    try:
+        return open_landmark_model(args.model), False
+    except SolveError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None, True
+
+
 def run_solve_command(args) -> int:
     from ..io import read_take
     from ..pipeline import solve_take
 
-    model = None
-    if not args.labeled:
-        try:
-            model = open_landmark_model(args.model)
-        except SolveError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+    model, failed = command_model(args)
+    if failed:
+        return 2
     take = read_take(args.input)
     options = SolveOptions(method=args.method, use=args.use, prior=args.prior, window=args.window,
                            smooth_weight=args.smooth, interruptible=True, **stage_options(args))

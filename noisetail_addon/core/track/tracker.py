@@ -26,6 +26,7 @@ assigned markers' median fit residual is below ``hold_residual``.
 
 from __future__ import annotations
 
+import time
 import warnings
 from dataclasses import dataclass, field, replace
 
@@ -245,22 +246,12 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
     """Label every usable frame of ``points`` (F, N, 3). ``network(frame_indices) -> (targets
     (B, L, 3), sigma (B, L) or None)`` runs the landmark model on those frames; ``betas``: a known
     shape, else one is fitted to the seed candidates' network landmarks."""
-    import time
-
     o = tracker.options
     fitter = tracker.fitter
     num_frames = len(points)
     timings = {"network_s": 0.0, "seed_s": 0.0, "track_s": 0.0, "repair_s": 0.0}
     frames = Frames(num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
-    network_frames = 0
-
-    def run_network(idx):
-        nonlocal network_frames
-        t0 = time.perf_counter()
-        targets, sigma = network(idx)
-        network_frames += len(idx)
-        timings["network_s"] += time.perf_counter() - t0
-        return targets, sigma
+    run_network = _TimedNetwork(network, timings)
 
     lanes = lane_bounds(usable, fps, o)
     if not lanes:
@@ -293,7 +284,22 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
     started = time.perf_counter()
     holds = _repair_runs(tracker, points, frames, usable, betas, typical, run_network, cancel, interval)
     timings["repair_s"] = time.perf_counter() - started
-    return _result(frames, betas, typical, network_frames, timings, o.explained_radius, holds)
+    return _result(frames, betas, typical, run_network.frames, timings, o.explained_radius, holds)
+
+
+class _TimedNetwork:
+    """``network(idx) -> (targets, sigma)`` that counts the frames it ran on and its time
+    (``timings["network_s"]``)."""
+
+    def __init__(self, network, timings: dict):
+        self.network, self.timings, self.frames = network, timings, 0
+
+    def __call__(self, idx):
+        t0 = time.perf_counter()
+        targets, sigma = self.network(idx)
+        self.frames += len(idx)
+        self.timings["network_s"] += time.perf_counter() - t0
+        return targets, sigma
 
 
 def _repair_runs(tracker: Tracker, points, frames: Frames, usable, betas, typical, run_network, cancel,
@@ -335,20 +341,10 @@ def relabel_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Tr
     of tracked one after another. Runs that then do not hold are repaired by tracking, as in
     ``track_take``. For a placement that changed at a few markers (a marker found away from its
     site): it keeps the earlier labeling's mistakes elsewhere, so a calibration pass tracks afresh."""
-    import time
-
     o = tracker.options
     num_frames = len(points)
     timings = {"network_s": 0.0, "relabel_s": 0.0, "repair_s": 0.0}
-    network_frames = 0
-
-    def run_network(idx):
-        nonlocal network_frames
-        t0 = time.perf_counter()
-        targets, sigma = network(idx)
-        network_frames += len(idx)
-        timings["network_s"] += time.perf_counter() - t0
-        return targets, sigma
+    run_network = _TimedNetwork(network, timings)
 
     started = time.perf_counter()
     betas = np.asarray(betas, dtype=np.float64)
@@ -373,7 +369,7 @@ def relabel_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Tr
     interval = max(1, int(round(o.reacquire_interval_s * fps)))
     holds = _repair_runs(tracker, points, frames, usable, betas, typical, run_network, cancel, interval)
     timings["repair_s"] = time.perf_counter() - started
-    return _result(frames, betas, typical, network_frames, timings, o.explained_radius, holds)
+    return _result(frames, betas, typical, run_network.frames, timings, o.explained_radius, holds)
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
