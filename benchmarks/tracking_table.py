@@ -96,6 +96,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("takes", nargs="*", help="labeled takes (default: every shared real take)")
     ap.add_argument("--pig", action="store_true", help="also the suite's Plug-in Gait takes, with the PiG model")
+    ap.add_argument("--pig-only", action="store_true", help="only the suite's Plug-in Gait takes (with the PiG model)")
     ap.add_argument("--corrupt", nargs="+", default=["none"], choices=("none", "paper", "heavy"))
     ap.add_argument("--frames", default=None)
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
@@ -109,8 +110,8 @@ def main(argv=None) -> int:
     from noisetail_addon.core.layouts.calibrate import CalibrationOptions, calibrate_layout
     from noisetail_addon.core.pipeline import open_landmark_model
 
-    takes = [(Path(t), None) for t in args.takes] or [(t, None) for t in shared_real_takes()]
-    if args.pig:
+    takes = [] if args.pig_only else [(Path(t), None) for t in args.takes] or [(t, None) for t in shared_real_takes()]
+    if args.pig or args.pig_only:
         from plug_in_gait_table import DEFAULT_SUITE, find_pig_takes
         takes += [(path, PIG_MODEL) for path, _ in find_pig_takes(Path(DEFAULT_SUITE))[0]]
     models = {}
