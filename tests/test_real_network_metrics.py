@@ -179,42 +179,44 @@ def test_asymmetry_heights_swapped_on_01_01(cmu, c3d_01_01):
 
 
 # Issue 23's aim for the network alone on a subject of the CMU set: legs and arms swapped in
-# fewer than 1 % of frames.
+# fewer than 1 % of frames, and at least 95 % of the markers on their own point.
 SWAP_AIM_PCT = 1.0
-# What the shipped model (the balanced continuation, before issue 23) measures on 01_01 with its
-# asymmetry heights swapped: legs swapped in 81.4 % of the frames, arms in 6.8 %. It misses the aim
-# (the fine-tune below meets it but was not shipped: training/README.md, issue 23); these bounds
-# hold it where it is, so that a change to it shows.
-SHIPPED_HEIGHTS_SWAPPED_LEGS_PCT, SHIPPED_HEIGHTS_SWAPPED_ARMS_PCT = 82.0, 7.0
-WIDE_CHECKPOINT = "training/checkpoints/cpu_points_wide_best.pt"
+ON_OWN_AIM_PCT = 95.0
+# The shipped model's checkpoint (the wide-placement fine-tune, issue 23): the ONNX file in
+# assets/models is its export.
+SHIPPED_CHECKPOINT = "training/checkpoints/cpu_points_wide_last.pt"
 
 
 def test_shipped_model_on_01_01_with_its_asymmetry_heights_swapped(c3d_01_01):
-    """Issue 23's test on the shipped model: a MISS, held at its measured figures (see above)."""
+    """Issue 23: subject 1 wearing the thigh, shin and forearm markers at the other side's heights
+    (as CMU subject 2 does) keeps its legs' and arms' labels, the network alone (the model shipped
+    before the wide-placement fine-tune swapped the legs in 81.4 % of these frames; this one
+    measures 0.1 % / 0.0 %, 96.4 % of markers on their point)."""
     from noisetail_addon.core.infer import default_model_path
     from training.evaluate import real_take_report
 
     report = real_take_report(default_model_path(), c3d_01_01, swap_heights=True)
     assert report["asymmetry_heights_swapped"] and report["frames"] > 2000
-    assert report["swaps_pct"]["legs_swapped"] <= SHIPPED_HEIGHTS_SWAPPED_LEGS_PCT
-    assert report["swaps_pct"]["arms_swapped"] <= SHIPPED_HEIGHTS_SWAPPED_ARMS_PCT
+    assert report["swaps_pct"]["legs_swapped"] < SWAP_AIM_PCT
+    assert report["swaps_pct"]["arms_swapped"] < SWAP_AIM_PCT
+    assert report["markers_on_own_pct"] >= ON_OWN_AIM_PCT
 
 
-def test_wide_placement_fine_tune_keeps_legs_and_arms_of_01_01_with_its_heights_swapped(c3d_01_01, tmp_path):
-    """Issue 23: subject 1 wearing the thigh, shin and forearm markers at the other side's heights
-    (as CMU subject 2 does) keeps its legs' and arms' labels, the network alone: the fine-tune on
-    the wide-placement stream (``training/configs/cpu_points_wide.json``, 40 CPU-minutes from the
-    shipped model) measures 0.2 % / 0.0 %."""
+def test_shipped_model_is_the_export_of_its_committed_checkpoint(c3d_01_01, tmp_path):
+    """The checkpoint committed beside the shipped model (for resuming and warm starts) exports to
+    the same network: one take's clouds give the same landmarks through both files."""
     pytest.importorskip("torch", reason="the training extra is not installed (torch)")
     from pathlib import Path
 
-    from training.evaluate import real_take_report
+    from noisetail_addon.core.infer import LandmarkModel, default_model_path
+    from noisetail_addon.core.io import read_take
     from training.export import export_model, load_checkpoint_model, training_summary
 
-    checkpoint = Path(__file__).resolve().parents[1] / WIDE_CHECKPOINT
+    checkpoint = Path(__file__).resolve().parents[1] / SHIPPED_CHECKPOINT
     net, ckpt = load_checkpoint_model(checkpoint)
-    model = export_model(net, tmp_path / "wide.onnx", training=training_summary(ckpt))
-    report = real_take_report(model, c3d_01_01, swap_heights=True)
-    assert report["swaps_pct"]["legs_swapped"] < SWAP_AIM_PCT
-    assert report["swaps_pct"]["arms_swapped"] < SWAP_AIM_PCT
-    assert report["markers_on_own_pct"] >= 95.0
+    exported = export_model(net, tmp_path / "again.onnx", training=training_summary(ckpt))
+    clouds = np.asarray(read_take(c3d_01_01).points[:64:8], dtype=np.float64)
+    ours = LandmarkModel(exported, threads=1).predict(clouds)
+    shipped = LandmarkModel(default_model_path(), threads=1).predict(clouds)
+    # the same weights through the same exporter: equal up to float32 rounding of the landmarks
+    np.testing.assert_allclose(ours.positions, shipped.positions, atol=1e-5, equal_nan=True)
