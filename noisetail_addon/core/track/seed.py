@@ -144,6 +144,13 @@ def relabeling_flags(tracker, network_targets: np.ndarray, names) -> dict[str, n
             flags[name] = np.ones(count, dtype=bool)
         else:
             flags[name] = ambiguity[pair] >= AMBIGUOUS
+            if pair == "feet" and "legs" in ambiguity:
+                # The legs' markers include the feet's: where a whole leg is on the wrong side both
+                # checks read ~1 and the legs swap is the one that explains it; a feet-only swap
+                # there leaves the thighs and shins crossed, yet its body can win on a lower pose
+                # energy (the shipped model's legs relabeled on 01_01: LKNE read as LSHN for the
+                # whole take). It is tried where the feet are more clearly wrong than the legs.
+                flags[name] &= ambiguity[pair] > ambiguity["legs"]
     return flags
 
 
