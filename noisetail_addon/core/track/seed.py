@@ -46,45 +46,59 @@ def seed_frames(tracker, points, network_targets, network_sigma, betas, frames: 
     allowed = np.concatenate([np.ones((len(SEED_STARTS), count), dtype=bool)] + [flagged[n][None] for n in names])
     names = list(SEED_STARTS) + names
     num_hypotheses = len(names)
-    hypotheses = Frames(num_hypotheses * count, tracker.num_markers, tracker.num_landmarks, frames.rot.shape[1])
-    hypotheses.state[:] = np.tile(frames.state[idx], num_hypotheses)
-    rows_all = np.arange(num_hypotheses * count)
-    gates = np.full((num_hypotheses * count, tracker.num_markers), tracker.options.gate_body)
+    # One row per (hypothesis, frame) that may win: a relabeling is fitted, associated and refitted
+    # only on the frames it is tried on (the fits are per frame, so a row's result does not depend
+    # on which others share its batch).
+    row_hypothesis, row_frame = np.nonzero(allowed)
+    row_of = np.full((num_hypotheses, count), -1, dtype=np.int64)
+    row_of[row_hypothesis, row_frame] = np.arange(len(row_frame))
+    hypotheses = Frames(len(row_frame), tracker.num_markers, tracker.num_landmarks, frames.rot.shape[1])
+    hypotheses.state[:] = frames.state[idx][row_frame]
+    gates = np.full((len(row_frame), tracker.num_markers), tracker.options.gate_body)
     options = tracker.seed_fit if init is None else tracker.refit
     for start in range(0, count, chunk):
-        sl = slice(start, start + chunk)
-        start_pose = None if init is None else (init[0][sl], init[1][sl])
+        span = np.arange(start, min(start + chunk, count))
 
-        def fit(order):
-            return tracker.fitter.fit(network_targets[sl][:, order], betas=betas, options=options, init=start_pose,
-                                      sigma_seed=None if network_sigma is None else network_sigma[sl][:, order])
+        def fit(order, frames_in=span):
+            start_pose = None if init is None else (init[0][frames_in], init[1][frames_in])
+            return tracker.fitter.fit(network_targets[frames_in][:, order], betas=betas, options=options,
+                                      init=start_pose,
+                                      sigma_seed=None if network_sigma is None else network_sigma[frames_in][:, order])
 
         own = fit(slice(None))
         turned = own.rot_local.copy()
         turned[:, 0] = _half_turn_about(own.rot_local[:, 0] @ np.array([0.0, 1.0, 0.0])) @ own.rot_local[:, 0]
-        rest_rot, rest_trans = tracker.fitter.initial_alignment(network_targets[sl], np.broadcast_to(
+        rest_rot, rest_trans = tracker.fitter.initial_alignment(network_targets[span], np.broadcast_to(
             tracker.fitter.body._betas(betas), (len(own.trans), tracker.fitter.num_betas)))
-        starts = [(own.rot_local, own.trans, own.sigma), (turned, own.trans, own.sigma),
-                  (rest_rot, rest_trans, own.sigma)]
-        for order in maps:
-            relabeled = fit(order)
-            starts.append((relabeled.rot_local, relabeled.trans, relabeled.sigma))
-        for h, (rot, trans, sigma) in enumerate(starts):
-            rows = np.arange(start, min(start + chunk, count)) + h * count
+        starts = [(span, own.rot_local, own.trans, own.sigma), (span, turned, own.trans, own.sigma),
+                  (span, rest_rot, rest_trans, own.sigma)]
+        for h, order in enumerate(maps, start=len(SEED_STARTS)):
+            tried = span[allowed[h, span]]
+            if len(tried):
+                relabeled = fit(order, tried)
+                starts.append((tried, relabeled.rot_local, relabeled.trans, relabeled.sigma))
+            else:
+                starts.append((tried, None, None, None))
+        for h, (frames_in, rot, trans, sigma) in enumerate(starts):
+            if not len(frames_in):
+                continue
+            rows = row_of[h, frames_in]
             hypotheses.rot[rows], hypotheses.trans[rows], hypotheses.sigma[rows] = rot, trans, sigma
             hypotheses.body[rows] = tracker.body_markers(betas, rot, trans)
             gates[rows] = tracker.body_gate(sigma)
-    all_points = np.concatenate([points] * num_hypotheses)
+    all_points = points[row_frame]
+    rows_all = np.arange(len(row_frame))
     for _ in range(tracker.options.seed_rounds):
         tracker.associate_batch(hypotheses.body, gates, all_points, hypotheses, rows_all)
         tracker.fit_assigned(all_points, hypotheses, rows_all, betas, (hypotheses.rot, hypotheses.trans), tracker.refit)
         gates = tracker.body_gate(hypotheses.sigma)
-    hypotheses.hypothesis[:] = np.repeat(np.array(names, dtype=object), count)
+    hypotheses.hypothesis[:] = np.array(names, dtype=object)[row_hypothesis]
     # A relabeling overrules the network's own labels only by a clear margin: on a subject the
     # network reads right its swaps explain the points about as well (HDM05: within a marker).
-    margin = np.array([0.0 if name in SEED_STARTS else RELABEL_MARGIN for name in names])[:, None]
-    score = np.where(allowed, seed_score(tracker, hypotheses).reshape(num_hypotheses, count) - margin, -np.inf)
-    pick = np.argmax(score, axis=0) * count + np.arange(count)
+    margin = np.array([0.0 if name in SEED_STARTS else RELABEL_MARGIN for name in names])
+    score = np.full((num_hypotheses, count), -np.inf)
+    score[row_hypothesis, row_frame] = seed_score(tracker, hypotheses) - margin[row_hypothesis]
+    pick = row_of[np.argmax(score, axis=0), np.arange(count)]
     frames.copy_rows(hypotheses, idx, pick)
 
 
