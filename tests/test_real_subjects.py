@@ -172,3 +172,47 @@ def test_the_blind_solve_of_cmu_subject_2_calibrates_and_labels_the_legs(model):
     per_marker = report["all_recorded"]["per_marker"]
     for marker in ("LTHI", "LKNE", "LSHN", "RTHI", "RKNE", "RSHN"):  # the legs the network swaps
         assert per_marker[marker]["rmse_mm"] < 50, (marker, per_marker[marker])
+
+
+def _worn_like_hdm05(body, layout) -> Layout:
+    """The layout as HDM05 wears the CMU set's back markers: RBAC on the left of the back (the
+    mirror image of its site), T10 higher up the spine, at RBAC's height."""
+    rest = body.forward(np.zeros(body.num_betas), vertex_ids="all").vertices[0]
+    labels = layout.marker_labels
+    t10, rbac = layout.markers[labels.index("T10")], layout.markers[labels.index("RBAC")]
+    mirrored = rest[rbac.vertex] * np.array([-1.0, 1.0, 1.0])
+    left_back = int(np.argmin(np.linalg.norm(rest - mirrored, axis=1)))
+    high = rest[t10.vertex] + np.array([0.0, rest[rbac.vertex][1] - rest[t10.vertex][1], 0.0])
+    back = np.flatnonzero(rest[:, 2] < rest[t10.vertex][2] + 0.03)  # the back's skin, not the chest's
+    high_t10 = int(back[np.argmin(np.linalg.norm(rest[back] - high, axis=1))])
+    markers = [LayoutMarker(m.label, left_back if m.label == "RBAC" else high_t10 if m.label == "T10" else m.vertex,
+                            m.distance_from_skin, m.offset) for m in layout.markers]
+    return Layout(layout.name + "_hdm05_back", layout.body, markers, list(layout.joints), layout.description,
+                  layout.source_path, dict(layout.extra))
+
+
+def test_midline_markers_undo_a_lab_s_back_marker_swap(example):
+    """HDM05 (another lab) wears RBAC on the left of the back and T10 high: the first labeling
+    reads the two the wrong way round in every frame, and both placements explain the points.
+    The layout's midline list tells them apart: the swap is found from the labeled points; the
+    right labeling, and the shipped layout's own subject, are left alone."""
+    from types import SimpleNamespace
+
+    from noisetail_addon.core.rotations import axis_angle_to_matrix
+    from noisetail_addon.core.solve.calibration import midline_relabeling
+
+    take, body, layout, truth = example
+    assert set(layout.extra["midline"]) == {"C7", "T10", "CLAV", "STRN"}
+    labeled = solve_take(take, None, body, layout, options=SolveOptions())
+    poses = np.asarray(labeled.poses).reshape(take.num_frames, body.num_joints, 3)
+    tracked = SimpleNamespace(betas=np.asarray(labeled.betas, dtype=np.float64), rot=axis_angle_to_matrix(poses),
+                              trans=np.asarray(labeled.trans, dtype=np.float64))
+    confident = np.ones(take.num_frames, dtype=bool)
+    worn = _worn_like_hdm05(body, layout)
+    points = LayoutLandmarks(body, worn.with_joints([]))(tracked.betas, poses, tracked.trans)
+    t10, rbac = layout.marker_labels.index("T10"), layout.marker_labels.index("RBAC")
+    swapped = points.copy()
+    swapped[:, [t10, rbac]] = swapped[:, [rbac, t10]]
+    assert midline_relabeling(body, layout, tracked, swapped, confident) == [(t10, rbac)]
+    assert midline_relabeling(body, layout, tracked, points, confident) == []
+    assert midline_relabeling(body, layout, tracked, truth, confident) == []  # CMU subject 1 as recorded

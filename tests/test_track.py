@@ -301,3 +301,39 @@ def test_a_calibration_window_too_short_to_calibrate_still_labels_the_whole_take
     assert result.report["mode"] == "tracked" and result.solved.all()
     assert result.report["tracking"]["frames_holding"] == 120
     assert labeling_metrics(result.point_labels, point_truth)["f1"] > 0.98
+
+
+def test_a_gap_between_seeds_is_decided_over_its_length(example):
+    """Forward and backward passes over a gap are kept apart and the gap takes one switch between
+    them, where the two explain the most points in all: the forward pass right up to frame 7 and
+    the backward from frame 3 give a right labeling throughout; a frame where a pass that is wrong
+    everywhere else scores a little higher than the right one does not hand it the frame."""
+    from noisetail_addon.core.pipeline import make_fitter
+    from noisetail_addon.core.track import Tracker
+    from noisetail_addon.core.track.frames import Frames
+    from noisetail_addon.core.track.tracker import _decide_gap
+
+    _, body, layout, _ = example
+    tracker = Tracker(make_fitter(body, layout, SolveOptions()))
+    n, markers = 10, tracker.num_markers
+    passes = Frames(2 * n, markers, tracker.num_landmarks, body.num_joints)
+    passes.assign[:] = np.arange(markers)
+    passes.done[:] = True
+    explained = np.zeros((2 * n, markers))
+    explained[:, :5] = 1.0  # a wrong labeling: 5 markers the body does not explain
+    explained[:7, :5] = 0.0  # forward right on frames 0-6
+    explained[n + 3:, :5] = 0.0  # backward right on frames 3-9
+    passes.marker_residual[:] = explained
+    span = np.arange(n)
+    rows = _decide_gap(tracker, passes, span, True, True, n)
+    assert len(rows) == n and (tracker.score(passes, rows) == markers).all(), rows
+    assert (np.diff((rows >= n).astype(int)) >= 0).all()  # forward, then backward: one switch
+
+    passes.marker_residual[:] = 0.0
+    passes.marker_residual[n:, :5] = 1.0  # backward wrong everywhere ...
+    passes.marker_residual[n + 4] = 0.0  # ... but at frame 4, where it explains all
+    passes.marker_residual[4, :1] = 1.0  # and forward one marker fewer
+    rows = _decide_gap(tracker, passes, span, True, True, n)
+    assert (rows == span).all(), rows  # the right pass keeps the whole gap
+    assert (_decide_gap(tracker, passes, span, False, True, n) == span + n).all()  # the take's start: backward only
+    assert (_decide_gap(tracker, passes, span, True, False, n) == span).all()

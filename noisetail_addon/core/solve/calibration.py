@@ -3,6 +3,7 @@ confidently, and the check that undoes label swaps a calibration would learn."""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,98 @@ def calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout
                "rmse_after_mm": float(np.sqrt(np.nanmean(result.rmse_after ** 2)) * 1e3),
                "betas": [float(b) for b in result.betas]}
     return (calibrated, result.betas, summary), summary
+
+
+# A marker the layout lists as worn on the midline ("midline": the spine, the sternum) whose labeled
+# points sit further than this from the body's midline is taken for another label's marker; one
+# whose points sit within it is on the midline. Labs' midline markers sit within 2 cm of it (CMU
+# 01_01, 02_05, HDM05: T10, C7, CLAV, STRN 0-21 mm); the CMU set's asymmetry marker RBAC 87-102 mm,
+# HDM05's T10 read as RBAC's points 47-57 mm.
+MIDLINE_TOLERANCE_M = 0.04
+MIDLINE_JOINTS = ("pelvis", "spine1", "spine2", "spine3", "neck", "head")
+MIDLINE_SAMPLE_FRAMES = 240  # confident frames the lateral offsets are read from (spread over the take)
+
+
+def _placement(marker) -> tuple:
+    return marker.vertex, marker.distance_from_skin, marker.offset
+
+
+def swap_labels(tracked, layout: Layout, swaps) -> Layout:
+    """Apply ``swaps`` ([(a, b), ...] marker indices) to a labeling and the layout it was made
+    with: the points labeled a become b's and the other way round, and so do the placements
+    learned from them (the labeling and the placements stay one pair; only the names move).
+    ``tracked`` is changed in place; returns the layout with the placements swapped."""
+    markers = list(layout.markers)
+    for a, b in swaps:
+        for name in ("point_of_marker", "confidence", "distance", "sigma"):
+            array = getattr(tracked, name)
+            array[:, [a, b]] = array[:, [b, a]]
+        markers[a], markers[b] = (type(markers[a])(layout.markers[a].label, *_placement(layout.markers[b])),
+                                  type(markers[b])(layout.markers[b].label, *_placement(layout.markers[a])))
+    return Layout(layout.name, layout.body, markers, list(layout.joints), layout.description, layout.source_path,
+                  dict(layout.extra))
+
+
+def midline_relabeling(body: BodyModel, layout: Layout, tracked, labeled: np.ndarray, confident: np.ndarray):
+    """Label swaps that put the layout's midline markers back on the midline: [(a, b), ...] marker
+    indices whose labels the first labeling swapped. A lab that wears a back marker elsewhere
+    than the layout (HDM05: the CMU set's RBAC on the left of the back, its T10 higher than
+    CMU's) gets the two labeled the wrong way round from the first labeling on (every frame of
+    the take): both placements then explain the points, and nothing in the residuals tells them
+    apart. The midline does: each marker's labeled points are carried into the rest pose by
+    the joint that drives it (the tracked bodies) and their median offset across the body read;
+    a midline marker off the midline whose points lie within ``RELABEL_GATE_M`` of a marker's
+    that sits on it (and is not a midline marker itself) swaps labels with the nearest such (at
+    most one swap a call)."""
+    midline = [layout.marker_labels.index(label) for label in layout.extra.get("midline", [])
+               if label in layout.marker_labels]
+    frames = np.flatnonzero(confident)
+    if not midline or len(frames) == 0:
+        return []
+    frames = frames[np.linspace(0, len(frames) - 1, min(MIDLINE_SAMPLE_FRAMES, len(frames))).round().astype(int)]
+    from ..track.seed import landmark_joints
+
+    num_markers = layout.num_markers
+    joints = landmark_joints(body, layout)[:num_markers]
+    skin = body.forward(tracked.betas, tracked.rot[frames], tracked.trans[frames]).skinning[:, joints]  # (F, M, 3, 4)
+    points = labeled[frames]
+    seen = np.isfinite(points).all(-1)
+    rest_points = np.einsum("fmji,fmj->fmi", skin[..., :3], np.nan_to_num(points) - skin[..., 3])  # R^T (x - t)
+    rest_points[~seen] = np.nan
+    counted = seen.sum(0) >= CALIBRATION_MIN_FRAMES
+    with warnings.catch_warnings():  # a marker never seen: an all-NaN median, not counted
+        warnings.simplefilter("ignore", RuntimeWarning)
+        where = np.nanmedian(rest_points, axis=0)  # (M, 3) each marker's points in the rest pose
+    # The midline, where a marker is checked against it: the plane (lateral X as a function of
+    # height Y and depth Z) through the other midline markers' points, so that a tracked body
+    # that a swap has turned or shifted against the points (HDM05: the spine 5 cm to one side
+    # of the back markers) measures from where the points say the midline is; with fewer than
+    # three others, the spine's joints at rest.
+    spine = [body.joint_index(name) for name in MIDLINE_JOINTS if name in body.joint_names]
+    spine_x = float(np.median(body.rest_joints(tracked.betas)[0][spine, 0]))
+
+    def lateral_offsets(m) -> np.ndarray:
+        others = [k for k in midline if k != m and counted[k]]
+        if len(others) < 3:
+            return np.abs(where[:, 0] - spine_x)
+        design = np.column_stack([np.ones(len(others)), where[others, 1], where[others, 2]])
+        plane = np.linalg.lstsq(design, where[others, 0], rcond=None)[0]
+        return np.abs(where[:, 0] - (plane[0] + plane[1] * where[:, 1] + plane[2] * where[:, 2]))
+
+    # One swap at a time, the midline marker furthest off first: a swapped one also tilts the plane
+    # the others are measured from (the next calibration pass reads them again).
+    offsets = {m: lateral_offsets(m) for m in midline if counted[m]}
+    for m in sorted(offsets, key=lambda k: -offsets[k][k]):
+        off = offsets[m]
+        if off[m] <= MIDLINE_TOLERANCE_M:
+            break
+        distance = np.linalg.norm(where - where[m], axis=1)
+        on_midline = counted & (off <= MIDLINE_TOLERANCE_M) & (distance < RELABEL_GATE_M)
+        on_midline[midline] = False
+        if on_midline.any():
+            candidates = np.flatnonzero(on_midline)
+            return [(int(m), int(candidates[np.argmin(distance[candidates])]))]
+    return []
 
 
 # A cycle of labels is re-assigned when the placements it needs lie this much closer (each, and in

@@ -12,7 +12,7 @@ from ..body import BodyModel
 from ..fit.noise_aware import BodyFitter
 from ..io.take import MarkerTake
 from ..layouts import Layout
-from .calibration import Calibration, calibrate_subject
+from .calibration import Calibration, calibrate_subject, confident_frames, midline_relabeling, swap_labels
 from .inputs import make_fitter, model_landmarks, resolve_body, resolve_layout
 from .result import SolveOptions
 
@@ -108,6 +108,20 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
             tracked.discovered = list(found)
     if cancel is not None and cancel.is_set() and calibration is None:
         note = {"skipped": "the solve was cancelled before the subject was calibrated"}
+    elif tracked is not None and not (cancel is not None and cancel.is_set()):
+        # The last labeling's names checked against the layout's midline markers (a lab that wears
+        # a back marker elsewhere: HDM05's T10 and RBAC read the wrong way round in every frame).
+        # Only the names of the two are swapped, with their placements: the tracking is kept as
+        # it is (fed into a calibration pass instead, the swap sent HDM05's next labeling 15 mm
+        # worse elsewhere).
+        swaps = midline_relabeling(body, layout, tracked, tracked.labeled_points(points), confident_frames(tracked))
+        if swaps:
+            layout = swap_labels(tracked, layout, swaps)
+            fitter = make_fitter(body, layout, opts)
+            if calibration is not None:
+                calibration.report_summary["midline_relabeled"] = [
+                    [layout.marker_labels[a], layout.marker_labels[b]] for a, b in swaps]
+            note = dict(note, midline_relabeled=[[layout.marker_labels[a], layout.marker_labels[b]] for a, b in swaps])
     return tracked, layout, fitter, calibration, note
 
 

@@ -10,8 +10,10 @@ seeds each lane and re-acquires where tracking loses hold.
 
 Offline (``track_take``): the take is cut into lanes solved side by side (vectorised fits). Each
 lane's seed is the best of a few candidate frames near its start (network -> cold fit ->
-associate -> refit to the assigned points; best = most markers assigned); from the seed the
-lane is tracked forward to its end and backward to its start. Then every run of frames that did
+associate -> refit to the assigned points; best = most markers assigned). Each gap between two
+seeds is tracked forward from the one and backward from the other, each pass on its own, and
+decided over its length: forward up to one frame, backward from it on, at the frame where the two
+explain the most points over the gap (the take's ends: the one pass that reaches them). Then every run of frames that did
 not hold (the network's bad frames: a take's opening T-pose, say) is tracked again from the
 nearest frame that held on each side -- backward from the frame after the run, forward from the
 frame before it -- and each frame keeps the pass that labeled it best.
@@ -264,20 +266,36 @@ def track_take(points: np.ndarray, usable: np.ndarray, fps: float, tracker: Trac
     timings["seed_s"] = time.perf_counter() - started - timings["network_s"]
 
     # ------------------------------------------------------------ every gap between seeds, both ways
+    # Each gap is tracked forward from the seed before it and backward from the seed after it,
+    # each pass on its own (the forward results in ``passes``' first num_frames rows, the backward
+    # in the rest), and the gap is then decided over its whole length: forward up to one frame,
+    # backward from there on, the frame chosen so that the two explain the most points over the
+    # gap. A frame-by-frame choice, with each pass going on from the frame's better result, let a
+    # near tie at one frame hand a wrong limb labeling to both passes (HDM05: the right foot's
+    # markers shifted one along it for 2.2 s, both passes wrong, forward right up to the frame it
+    # took the backward pass's result).
     started = time.perf_counter()
-    tracks = []
+    passes = Frames(2 * num_frames, tracker.num_markers, tracker.num_landmarks, fitter.body.num_joints)
+    passes.copy_rows(frames, seeds)
+    passes.copy_rows(frames, seeds + num_frames, seeds)
+    tracks, gaps = [], []
     bounds = [-1] + seeds.tolist() + [num_frames]
     for k in range(len(bounds) - 1):
         left, right = bounds[k], bounds[k + 1]
         span = np.arange(left + 1, right)
         span = span[usable[span]]
+        gaps.append((left, right, span))
         if left >= 0:
-            tracks.append((left, span, TRACK_FORWARD))
+            tracks.append((left, span, TRACK_FORWARD, 0))
         if right < num_frames:
-            tracks.append((right, span[::-1], TRACK_BACKWARD))
+            tracks.append((right, span[::-1], TRACK_BACKWARD, num_frames))
     interval = max(1, int(round(o.reacquire_interval_s * fps)))
-    _run_tracks(tracker, points, frames, tracks, betas, typical, run_network, progress, cancel,
-                total=2 * int(usable.sum()), keep_better=True, interval=interval)
+    _run_tracks(tracker, points, passes, tracks, betas, typical, run_network, progress, cancel,
+                total=2 * int(usable.sum()), interval=interval)
+    for left, right, span in gaps:
+        if len(span):
+            frames.copy_rows(passes, span, _decide_gap(tracker, passes, span, left >= 0, right < num_frames,
+                                                       num_frames))
     timings["track_s"] = time.perf_counter() - started
 
     # ------------------------------------------------------------ repair the runs that did not hold
@@ -300,6 +318,27 @@ class _TimedNetwork:
         self.frames += len(idx)
         self.timings["network_s"] += time.perf_counter() - t0
         return targets, sigma
+
+
+def _decide_gap(tracker: Tracker, passes: Frames, span: np.ndarray, has_forward: bool, has_backward: bool,
+                offset: int) -> np.ndarray:
+    """The rows of ``passes`` that label the gap ``span`` (its frames in order): the forward pass
+    (rows ``span``) up to a frame and the backward pass (rows ``span + offset``) from it on, at the
+    frame where the two together score most over the gap (``Tracker.score``: points explained,
+    less the pose's implausibility). A frame a pass did not reach (it was cancelled) scores
+    nothing there."""
+    forward, backward = span, span + offset
+    if not has_backward:
+        return forward
+    if not has_forward:
+        return backward
+    f = np.where(passes.done[forward], tracker.score(passes, forward), -np.inf)
+    b = np.where(passes.done[backward], tracker.score(passes, backward), -np.inf)
+    f, b = np.maximum(f, -1e9), np.maximum(b, -1e9)  # finite, so that the sums stay comparable
+    # total[k]: forward on the first k frames, backward on the rest (k = 0 ... len(span)).
+    total = np.concatenate([[0.0], np.cumsum(f)]) + np.concatenate([np.cumsum(b[::-1])[::-1], [0.0]])
+    switch = int(np.argmax(total))
+    return np.concatenate([forward[:switch], backward[switch:]])
 
 
 def _repair_runs(tracker: Tracker, points, frames: Frames, usable, betas, typical, run_network, cancel,
@@ -476,33 +515,37 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
 def _run_tracks(tracker: Tracker, points, frames: Frames, tracks, betas, typical, run_network, progress, cancel,
                 total: int, keep_better: bool = False, interval: int = 1):
     """Step every track one frame at a time, all tracks together. A track: (start frame, the
-    frames it visits in order, state name). ``keep_better``: a frame already labeled keeps its
-    old result unless the new one explains more markers (another pass over it)."""
+    frames it visits in order, state name[, row offset: it reads and writes ``frames``' rows
+    frame + offset, e.g. a pass kept apart from another over the same frames]). ``keep_better``:
+    a frame already labeled keeps its old result unless the new one explains more markers
+    (another pass over it)."""
+    offsets = np.array([t[3] if len(t) > 3 else 0 for t in tracks], dtype=np.int64)
     starts = np.array([t[0] for t in tracks], dtype=np.int64)
-    state = start_state(points[starts], frames, starts, tracker.options.offset_smoothing)
+    state = start_state(points[starts], frames, starts + offsets, tracker.options.offset_smoothing)
     steps = max((len(t[1]) for t in tracks), default=0)
     cooldown = np.zeros(len(tracks), dtype=np.int64)  # frames until a track may ask the network again
     done_count = 0
     for step in range(steps):
         active = np.array([k for k, t in enumerate(tracks) if step < len(t[1])], dtype=np.int64)
         idx = np.array([tracks[k][1][step] for k in active], dtype=np.int64)
+        rows_at = idx + offsets[active]
         names = [tracks[k][2] for k in active]
         may = cooldown[active] <= 0
-        out = _step(tracker, points[idx], state.take(active), betas, typical,
-                    lambda rows: run_network(idx[rows]), names, may_reacquire=may)
+        out = _step(tracker, points[idx], state.take(active), betas, typical, lambda rows: run_network(idx[rows]), names,
+                    may_reacquire=may)
         # A try that did not beat tracking waits ``interval`` frames before the next.
         failed = out.tried & (out.state != TRACK_REACQUIRED)
         cooldown[active] = np.where(failed, interval, cooldown[active] - 1)
         local = np.arange(len(idx))
         write = np.ones(len(idx), dtype=bool)
         if keep_better:
-            old, new = tracker.score(frames, idx), tracker.score(out)
-            write = ~frames.done[idx] | (new > old) | ((new == old) & (out.residual < frames.residual[idx]))
+            old, new = tracker.score(frames, rows_at), tracker.score(out)
+            write = ~frames.done[rows_at] | (new > old) | ((new == old) & (out.residual < frames.residual[rows_at]))
         rows = local[write]
-        frames.copy_rows(out, idx[rows], rows)
+        frames.copy_rows(out, rows_at[rows], rows)
         # Each track goes on from the frame's kept result (the other pass's, where that was better).
-        observed_now = observed_markers(points[idx], frames.assign[idx])
-        state.advance(active, observed_now, frames, idx)
+        observed_now = observed_markers(points[idx], frames.assign[rows_at])
+        state.advance(active, observed_now, frames, rows_at)
         if progress is not None and total:
             done_count += len(idx)
             progress(min(done_count, total), total)
