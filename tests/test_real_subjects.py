@@ -216,3 +216,25 @@ def test_midline_markers_undo_a_lab_s_back_marker_swap(example):
     assert midline_relabeling(body, layout, tracked, swapped, confident) == [(t10, rbac)]
     assert midline_relabeling(body, layout, tracked, points, confident) == []
     assert midline_relabeling(body, layout, tracked, truth, confident) == []  # CMU subject 1 as recorded
+
+
+def test_left_and_right_partners_read_the_wrong_way_round_are_swapped_back(example):
+    """The suite's NexGen test1 (Plug-in Gait): LTOE and RTOE read the wrong way round in every
+    frame, the fitted feet turned in to reach them. Read through the pelvis, each toe's points lie
+    on the other's side: the pair is named back; the right labeling is left alone."""
+    from types import SimpleNamespace
+
+    from noisetail_addon.core.rotations import axis_angle_to_matrix
+    from noisetail_addon.core.solve.calibration import side_relabeling
+
+    take, body, layout, truth = example
+    labeled = solve_take(take, None, body, layout, options=SolveOptions())
+    poses = np.asarray(labeled.poses).reshape(take.num_frames, body.num_joints, 3)
+    tracked = SimpleNamespace(betas=np.asarray(labeled.betas, dtype=np.float64), rot=axis_angle_to_matrix(poses),
+                              trans=np.asarray(labeled.trans, dtype=np.float64))
+    confident = np.ones(take.num_frames, dtype=bool)
+    ltoe, rtoe = layout.marker_labels.index("LTOE"), layout.marker_labels.index("RTOE")
+    swapped = truth.copy()
+    swapped[:, [ltoe, rtoe]] = swapped[:, [rtoe, ltoe]]
+    assert side_relabeling(body, layout, layout, tracked, swapped, confident) == [(ltoe, rtoe)]
+    assert side_relabeling(body, layout, layout, tracked, truth, confident) == []

@@ -112,6 +112,63 @@ def swap_labels(tracked, layout: Layout, swaps) -> Layout:
                   dict(layout.extra))
 
 
+def labeled_rest_positions(body: BodyModel, layout: Layout, tracked, labeled: np.ndarray, confident: np.ndarray,
+                           joint: int | None = None):
+    """((M, 3) each marker's labeled points carried into the rest pose by the joint that drives it
+    (or by ``joint`` for every marker: 0, the pelvis) in the tracked bodies, median over up to ``MIDLINE_SAMPLE_FRAMES`` confident frames; (M,) bool:
+    markers seen on enough of them)."""
+    from ..track.seed import landmark_joints
+
+    num_markers = layout.num_markers
+    frames = np.flatnonzero(confident)
+    if len(frames) == 0:
+        return np.full((num_markers, 3), np.nan), np.zeros(num_markers, dtype=bool)
+    frames = frames[np.linspace(0, len(frames) - 1, min(MIDLINE_SAMPLE_FRAMES, len(frames))).round().astype(int)]
+    joints = landmark_joints(body, layout)[:num_markers] if joint is None else np.full(num_markers, joint)
+    skin = body.forward(tracked.betas, tracked.rot[frames], tracked.trans[frames]).skinning[:, joints]  # (F, M, 3, 4)
+    points = labeled[frames]
+    seen = np.isfinite(points).all(-1)
+    rest_points = np.einsum("fmji,fmj->fmi", skin[..., :3], np.nan_to_num(points) - skin[..., 3])  # R^T (x - t)
+    rest_points[~seen] = np.nan
+    counted = seen.sum(0) >= CALIBRATION_MIN_FRAMES
+    with warnings.catch_warnings():  # a marker never seen: an all-NaN median, not counted
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(rest_points, axis=0), counted
+
+
+def side_relabeling(body: BodyModel, reference: Layout, layout: Layout, tracked, labeled: np.ndarray,
+                    confident: np.ndarray):
+    """Left/right partners labeled the wrong way round: [(a, b), ...] marker indices whose points
+    sit the wrong way round across the body (a's on b's side of b's). A marker's side is its ``reference`` site's (the
+    layout the solve started from: a calibration that learned a swap moves the sites across);
+    partners are each other's mirror image there (``track.seed.mirror_partners``); a marker's
+    points are read in the rest pose through the pelvis, so that the right toe's point labeled
+    LTOE lands right of the left toe's. The suite's NexGen test1 take (Plug-in Gait): LTOE and
+    RTOE read the wrong way round in every frame, the fitted feet turned in to reach them."""
+    from ..track.seed import mirror_partners
+
+    num_markers = layout.num_markers
+    spine = [body.joint_index(name) for name in MIDLINE_JOINTS if name in body.joint_names]
+    spine_x = float(np.median(body.rest_joints(tracked.betas)[0][spine, 0]))  # the midline at rest (X lateral)
+    sites = LayoutLandmarks(body, reference.with_joints([]))(tracked.betas)[0][:num_markers]
+    side = np.where(np.abs(sites[:, 0] - spine_x) > MIDLINE_TOLERANCE_M, np.sign(sites[:, 0] - spine_x), 0.0)
+    partner = mirror_partners(sites, num_markers)[:num_markers]
+    # Read through the pelvis, not the marker's own joint: a fit that follows swapped toes turns each
+    # foot in towards the other (test1), and in the foot's own frame the toe then looks at home.
+    where, counted = labeled_rest_positions(body, layout, tracked, labeled, confident, joint=0)
+    lateral = where[:, 0] - spine_x
+    swaps = []
+    for a in range(num_markers):
+        b = int(partner[a])
+        if b <= a or partner[b] != a or side[a] == 0 or side[b] != -side[a] or not (counted[a] and counted[b]):
+            continue
+        # a's points further to b's side than b's own, by more than the tolerance (read as an order
+        # across the body, not against the midline: a pelvis fitted to swapped feet sits off-centre)
+        if side[a] * (lateral[a] - lateral[b]) < -MIDLINE_TOLERANCE_M:
+            swaps.append((a, b))
+    return swaps
+
+
 def midline_relabeling(body: BodyModel, layout: Layout, tracked, labeled: np.ndarray, confident: np.ndarray):
     """Label swaps that put the layout's midline markers back on the midline: [(a, b), ...] marker
     indices whose labels the first labeling swapped. A lab that wears a back marker elsewhere
@@ -125,23 +182,11 @@ def midline_relabeling(body: BodyModel, layout: Layout, tracked, labeled: np.nda
     most one swap a call)."""
     midline = [layout.marker_labels.index(label) for label in layout.extra.get("midline", [])
                if label in layout.marker_labels]
-    frames = np.flatnonzero(confident)
-    if not midline or len(frames) == 0:
+    if not midline:
         return []
-    frames = frames[np.linspace(0, len(frames) - 1, min(MIDLINE_SAMPLE_FRAMES, len(frames))).round().astype(int)]
-    from ..track.seed import landmark_joints
-
-    num_markers = layout.num_markers
-    joints = landmark_joints(body, layout)[:num_markers]
-    skin = body.forward(tracked.betas, tracked.rot[frames], tracked.trans[frames]).skinning[:, joints]  # (F, M, 3, 4)
-    points = labeled[frames]
-    seen = np.isfinite(points).all(-1)
-    rest_points = np.einsum("fmji,fmj->fmi", skin[..., :3], np.nan_to_num(points) - skin[..., 3])  # R^T (x - t)
-    rest_points[~seen] = np.nan
-    counted = seen.sum(0) >= CALIBRATION_MIN_FRAMES
-    with warnings.catch_warnings():  # a marker never seen: an all-NaN median, not counted
-        warnings.simplefilter("ignore", RuntimeWarning)
-        where = np.nanmedian(rest_points, axis=0)  # (M, 3) each marker's points in the rest pose
+    where, counted = labeled_rest_positions(body, layout, tracked, labeled, confident)
+    if not counted.any():
+        return []
     # The midline, where a marker is checked against it: the plane (lateral X as a function of
     # height Y and depth Z) through the other midline markers' points, so that a tracked body
     # that a swap has turned or shifted against the points (HDM05: the spine 5 cm to one side

@@ -124,9 +124,9 @@ def calibration_line(report: dict) -> str | None:
         extra += f"; found {', '.join(calibration['discovered'])} away from the layout's sites"
     if calibration.get("relabeled"):
         extra += "; swapped back " + ", ".join("/".join(c) for c in calibration["relabeled"])
-    if calibration.get("midline_relabeled"):
-        extra += "; labels swapped to keep the midline markers on the midline: " + ", ".join(
-            "/".join(c) for c in calibration["midline_relabeled"])
+    if calibration.get("names_swapped"):
+        extra += "; names swapped to keep each side's markers on it and the midline's on the midline: " + ", ".join(
+            "/".join(c) for c in calibration["names_swapped"])
     ranges = calibration.get("frame_ranges_used") or []
     spans = ", ".join(f"{a}-{b - 1}" for a, b in ranges[:6]) + (", ..." if len(ranges) > 6 else "")
     return (f"subject calibration: marker RMSE {calibration['rmse_before_mm']:.1f} -> "

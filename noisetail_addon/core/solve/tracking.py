@@ -12,7 +12,9 @@ from ..body import BodyModel
 from ..fit.noise_aware import BodyFitter
 from ..io.take import MarkerTake
 from ..layouts import Layout
-from .calibration import Calibration, calibrate_subject, confident_frames, midline_relabeling, swap_labels
+from .calibration import (
+    Calibration, calibrate_subject, confident_frames, midline_relabeling, side_relabeling, swap_labels,
+)
 from .inputs import make_fitter, model_landmarks, resolve_body, resolve_layout
 from .result import SolveOptions
 
@@ -29,6 +31,7 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
     points = np.asarray(take.points, dtype=np.float64)
     visible_count = np.isfinite(points).all(-1).sum(1)
     usable = np.asarray(take.valid, dtype=bool) & (visible_count >= TrackOptions().min_points)
+    start_layout = layout  # the sides of the body are read from it (a calibration may move sites across)
 
     def network(idx):
         targets, sigma, _ = model_landmarks(model, points[idx], np.ones(len(idx), bool), opts.inference_batch, layout)
@@ -109,19 +112,24 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
     if cancel is not None and cancel.is_set() and calibration is None:
         note = {"skipped": "the solve was cancelled before the subject was calibrated"}
     elif tracked is not None and not (cancel is not None and cancel.is_set()):
-        # The last labeling's names checked against the layout's midline markers (a lab that wears
-        # a back marker elsewhere: HDM05's T10 and RBAC read the wrong way round in every frame).
+        # The last labeling's names checked against the sides of the body (left/right partners each
+        # on the other's side: the Plug-in Gait takes' toes) and the layout's midline markers (a lab
+        # that wears a back marker elsewhere: HDM05's T10 and RBAC the wrong way round throughout).
         # Only the names of the two are swapped, with their placements: the tracking is kept as
         # it is (fed into a calibration pass instead, the swap sent HDM05's next labeling 15 mm
         # worse elsewhere).
-        swaps = midline_relabeling(body, layout, tracked, tracked.labeled_points(points), confident_frames(tracked))
+        labeled, confident = tracked.labeled_points(points), confident_frames(tracked)
+        swaps = side_relabeling(body, start_layout, layout, tracked, labeled, confident)
+        for a, b in swaps:
+            labeled[:, [a, b]] = labeled[:, [b, a]]
+        swaps += midline_relabeling(body, layout, tracked, labeled, confident)
         if swaps:
             layout = swap_labels(tracked, layout, swaps)
             fitter = make_fitter(body, layout, opts)
             if calibration is not None:
-                calibration.report_summary["midline_relabeled"] = [
+                calibration.report_summary["names_swapped"] = [
                     [layout.marker_labels[a], layout.marker_labels[b]] for a, b in swaps]
-            note = dict(note, midline_relabeled=[[layout.marker_labels[a], layout.marker_labels[b]] for a, b in swaps])
+            note = dict(note, names_swapped=[[layout.marker_labels[a], layout.marker_labels[b]] for a, b in swaps])
     return tracked, layout, fitter, calibration, note
 
 
