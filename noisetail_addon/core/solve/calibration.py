@@ -4,7 +4,7 @@ confidently, and the check that undoes label swaps a calibration would learn."""
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -85,15 +85,11 @@ def calibrate_subject(take: MarkerTake, tracked, body: BodyModel, layout: Layout
 # A marker the layout lists as worn on the midline ("midline": the spine, the sternum) whose labeled
 # points sit further than this from the body's midline is taken for another label's marker; one
 # whose points sit within it is on the midline. Labs' midline markers sit within 2 cm of it (CMU
-# 01_01, 02_05, HDM05: T10, C7, CLAV, STRN 0-21 mm); the CMU set's asymmetry marker RBAC 87-102 mm,
-# HDM05's T10 read as RBAC's points 47-57 mm.
+# 01_01, 02_05, HDM05: T10, C7, CLAV, STRN 0-21 mm); the CMU set's asymmetry marker RBAC 87-102 mm.
+# HDM05 labeled the wrong way round, off the other midline markers' plane: T10 88 mm, RBAC 16 mm.
 MIDLINE_TOLERANCE_M = 0.04
 MIDLINE_JOINTS = ("pelvis", "spine1", "spine2", "spine3", "neck", "head")
 MIDLINE_SAMPLE_FRAMES = 240  # confident frames the lateral offsets are read from (spread over the take)
-
-
-def _placement(marker) -> tuple:
-    return marker.vertex, marker.distance_from_skin, marker.offset
 
 
 def swap_labels(tracked, layout: Layout, swaps) -> Layout:
@@ -106,10 +102,15 @@ def swap_labels(tracked, layout: Layout, swaps) -> Layout:
         for name in ("point_of_marker", "confidence", "distance", "sigma"):
             array = getattr(tracked, name)
             array[:, [a, b]] = array[:, [b, a]]
-        markers[a], markers[b] = (type(markers[a])(layout.markers[a].label, *_placement(layout.markers[b])),
-                                  type(markers[b])(layout.markers[b].label, *_placement(layout.markers[a])))
-    return Layout(layout.name, layout.body, markers, list(layout.joints), layout.description, layout.source_path,
-                  dict(layout.extra))
+        markers[a] = replace(layout.markers[b], label=layout.markers[a].label)
+        markers[b] = replace(layout.markers[a], label=layout.markers[b].label)
+    return replace(layout, markers=markers, joints=list(layout.joints), extra=dict(layout.extra))
+
+
+def _rest_midline_x(body: BodyModel, betas) -> float:
+    """The body's midline at rest (X is its lateral axis there): where its spine's joints lie."""
+    spine = [body.joint_index(name) for name in MIDLINE_JOINTS if name in body.joint_names]
+    return float(np.median(body.rest_joints(betas)[0][spine, 0]))
 
 
 def labeled_rest_positions(body: BodyModel, layout: Layout, tracked, labeled: np.ndarray, confident: np.ndarray,
@@ -148,8 +149,7 @@ def side_relabeling(body: BodyModel, reference: Layout, layout: Layout, tracked,
     from ..track.seed import mirror_partners
 
     num_markers = layout.num_markers
-    spine = [body.joint_index(name) for name in MIDLINE_JOINTS if name in body.joint_names]
-    spine_x = float(np.median(body.rest_joints(tracked.betas)[0][spine, 0]))  # the midline at rest (X lateral)
+    spine_x = _rest_midline_x(body, tracked.betas)
     sites = LayoutLandmarks(body, reference.with_joints([]))(tracked.betas)[0][:num_markers]
     side = np.where(np.abs(sites[:, 0] - spine_x) > MIDLINE_TOLERANCE_M, np.sign(sites[:, 0] - spine_x), 0.0)
     partner = mirror_partners(sites, num_markers)[:num_markers]
@@ -192,8 +192,7 @@ def midline_relabeling(body: BodyModel, layout: Layout, tracked, labeled: np.nda
     # that a swap has turned or shifted against the points (HDM05: the spine 5 cm to one side
     # of the back markers) measures from where the points say the midline is; with fewer than
     # three others, the spine's joints at rest.
-    spine = [body.joint_index(name) for name in MIDLINE_JOINTS if name in body.joint_names]
-    spine_x = float(np.median(body.rest_joints(tracked.betas)[0][spine, 0]))
+    spine_x = _rest_midline_x(body, tracked.betas)
 
     def lateral_offsets(m) -> np.ndarray:
         others = [k for k in midline if k != m and counted[k]]
@@ -204,7 +203,7 @@ def midline_relabeling(body: BodyModel, layout: Layout, tracked, labeled: np.nda
         return np.abs(where[:, 0] - (plane[0] + plane[1] * where[:, 1] + plane[2] * where[:, 2]))
 
     # One swap at a time, the midline marker furthest off first: a swapped one also tilts the plane
-    # the others are measured from (the next calibration pass reads them again).
+    # the others are measured from, so theirs would be read off a wrong plane.
     offsets = {m: lateral_offsets(m) for m in midline if counted[m]}
     for m in sorted(offsets, key=lambda k: -offsets[k][k]):
         off = offsets[m]
@@ -260,8 +259,7 @@ def relabel_swapped_placements(body: BodyModel, reference: Layout, calibrated: L
             # the points labelled i are marker target[i]: that label takes i's placement
             for i in cycle:
                 j = int(target[i])
-                m = calibrated.markers[i]
-                markers[j] = type(m)(calibrated.markers[j].label, m.vertex, m.distance_from_skin, m.offset)
+                markers[j] = replace(calibrated.markers[i], label=calibrated.markers[j].label)
             relabeled.append([calibrated.markers[i].label for i in cycle])
     if not relabeled:
         return calibrated, []

@@ -332,9 +332,9 @@ def _decide_gap(tracker: Tracker, passes: Frames, span: np.ndarray, has_forward:
         return forward
     if not has_forward:
         return backward
-    f = np.where(passes.done[forward], tracker.score(passes, forward), -np.inf)
-    b = np.where(passes.done[backward], tracker.score(passes, backward), -np.inf)
-    f, b = np.maximum(f, -1e9), np.maximum(b, -1e9)  # finite, so that the sums stay comparable
+    unreached = -1e9  # finite, so that the sums over the gap stay comparable
+    f = np.where(passes.done[forward], tracker.score(passes, forward), unreached)
+    b = np.where(passes.done[backward], tracker.score(passes, backward), unreached)
     # total[k]: forward on the first k frames, backward on the rest (k = 0 ... len(span)).
     total = np.concatenate([[0.0], np.cumsum(f)]) + np.concatenate([np.cumsum(b[::-1])[::-1], [0.0]])
     switch = int(np.argmax(total))
