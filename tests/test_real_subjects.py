@@ -238,3 +238,28 @@ def test_left_and_right_partners_read_the_wrong_way_round_are_swapped_back(examp
     swapped[:, [ltoe, rtoe]] = swapped[:, [rtoe, ltoe]]
     assert side_relabeling(body, layout, layout, tracked, swapped, confident) == [(ltoe, rtoe)]
     assert side_relabeling(body, layout, layout, tracked, truth, confident) == []
+
+
+def test_a_wrist_bar_read_the_wrong_way_round_is_named_back_by_its_handedness(example):
+    """Vicon's zerowire (Plug-in Gait): the left wrist bar's two ends, 44 mm apart, read the wrong
+    way round in every frame. Against the forearm's axis and the back of the hand (FIN), the
+    swapped labels put the hand on the palm's side: the pair is named back; the right labeling is
+    left alone, and so is a swap the hand cannot tell (FIN moved into the bar's plane)."""
+    from noisetail_addon.core.solve.calibration import handedness_relabeling
+
+    take, body, layout, truth = example
+    betas = np.zeros(body.num_betas)
+    confident = np.ones(take.num_frames, dtype=bool)
+    index = layout.marker_labels.index
+    lwra, lwrb, lelb, lfin = index("LWRA"), index("LWRB"), index("LELB"), index("LFIN")
+    swapped = truth.copy()
+    swapped[:, [lwra, lwrb]] = swapped[:, [lwrb, lwra]]
+    assert handedness_relabeling(body, layout, layout, betas, swapped, confident) == [(lwra, lwrb)]
+    assert handedness_relabeling(body, layout, layout, betas, truth, confident) == []
+    # FIN in the plane of the forearm and the bar: nothing tells the two ends apart
+    centre = 0.5 * (swapped[:, lwra] + swapped[:, lwrb])
+    normal = np.cross(centre - swapped[:, lelb], swapped[:, lwra] - swapped[:, lwrb])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    offset = np.einsum("fi,fi->f", normal, swapped[:, lfin] - centre)
+    swapped[:, lfin] -= offset[:, None] * normal
+    assert handedness_relabeling(body, layout, layout, betas, swapped, confident) == []

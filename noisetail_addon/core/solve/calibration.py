@@ -218,6 +218,59 @@ def midline_relabeling(body: BodyModel, layout: Layout, tracked, labeled: np.nda
     return []
 
 
+# A marker pair worn across a segment (a wrist bar's thumb and little-finger ends) is told apart
+# by handedness, which no placement height changes: the side of the plane through the segment's
+# axis and the pair on which a third marker beyond it sits (the hand's FIN on the back of the
+# hand). The labeled points must put it on the other side than the layout does on this share of
+# the confident frames where all four are seen, by at least ``HANDEDNESS_MIN_OFFSET_M`` (median),
+# for the two to swap names. Labs' FIN sits 7-21 mm off the bar's plane on the side the layout
+# says (CMU 01_01, 02_05, HDM05's left, NexGen test1, Vicon zerowire's left, every frame of most);
+# nearer than 5 mm (zerowire's right: 2 mm, HDM05's right: 4 mm) it tells nothing.
+HANDEDNESS_MIN_SHARE = 0.9
+HANDEDNESS_MIN_OFFSET_M = 0.005
+
+
+def handedness_offsets(pair_a: np.ndarray, pair_b: np.ndarray, axis_from: np.ndarray, towards: np.ndarray) -> np.ndarray:
+    """(...,) metres: how far ``towards`` sits off the plane through the segment's axis (from
+    ``axis_from`` to the pair's centre) and the pair (from b to a), signed by the normal
+    axis x (a - b). NaN where a point is missing or the plane is degenerate."""
+    centre = 0.5 * (pair_a + pair_b)
+    normal = np.cross(centre - axis_from, pair_a - pair_b)
+    length = np.linalg.norm(normal, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.einsum("...i,...i->...", normal, towards - centre) / np.where(length > 0, length, np.nan)
+
+
+def handedness_relabeling(body: BodyModel, reference: Layout, layout: Layout, betas, labeled: np.ndarray,
+                          confident: np.ndarray):
+    """Pairs across a segment labeled the wrong way round: [(a, b), ...] marker indices, from the
+    layout's ``"handedness"`` entries ({"pair": [A, B], "axis_from": ELB, "towards": FIN}). The
+    sign the ``reference`` layout's rest sites give is the anatomy's; the labeled points' sign,
+    frame by frame, is the labeling's (see ``HANDEDNESS_MIN_SHARE``). Vicon's zerowire take
+    (Plug-in Gait): its left wrist's two bar markers, 44 mm apart where the layout's CMU bar is
+    15 cm, read the wrong way round in every frame; the fitted forearm twisted to follow them."""
+    labels = layout.marker_labels
+    entries = [e for e in layout.extra.get("handedness", [])
+               if all(k in labels for k in (*e["pair"], e["axis_from"], e["towards"]))]
+    if not entries:
+        return []
+    sites = LayoutLandmarks(body, reference.with_joints([]))(betas)[0]
+    rows = labeled[np.flatnonzero(confident)]
+    swaps = []
+    for entry in entries:
+        a, b = (labels.index(k) for k in entry["pair"])
+        from_, towards = labels.index(entry["axis_from"]), labels.index(entry["towards"])
+        at_rest = float(handedness_offsets(sites[a], sites[b], sites[from_], sites[towards]))
+        if not abs(at_rest) >= HANDEDNESS_MIN_OFFSET_M:
+            continue  # the layout's own sites do not tell the two ends apart
+        seen = handedness_offsets(rows[:, a], rows[:, b], rows[:, from_], rows[:, towards])
+        seen = seen[np.isfinite(seen)] * np.sign(at_rest)  # > 0: the side the layout says
+        if (len(seen) >= CALIBRATION_MIN_FRAMES and np.mean(seen < 0) >= HANDEDNESS_MIN_SHARE
+                and np.median(seen) <= -HANDEDNESS_MIN_OFFSET_M):
+            swaps.append((a, b))
+    return swaps
+
+
 # A cycle of labels is re-assigned when the placements it needs lie this much closer (each, and in
 # all) to the shipped placements of the labels it takes.
 RELABEL_GAIN_FRACTION = 0.5

@@ -13,7 +13,8 @@ from ..fit.noise_aware import BodyFitter
 from ..io.take import MarkerTake
 from ..layouts import Layout
 from .calibration import (
-    Calibration, calibrate_subject, confident_frames, midline_relabeling, side_relabeling, swap_labels,
+    Calibration, calibrate_subject, confident_frames, handedness_relabeling, midline_relabeling, side_relabeling,
+    swap_labels,
 )
 from .inputs import make_fitter, model_landmarks, resolve_body, resolve_layout
 from .result import SolveOptions
@@ -114,7 +115,8 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
     elif tracked is not None and not (cancel is not None and cancel.is_set()):
         # The last labeling's names checked against the sides of the body (left/right partners each
         # on the other's side: the Plug-in Gait takes' toes) and the layout's midline markers (a lab
-        # that wears a back marker elsewhere: HDM05's T10 and RBAC the wrong way round throughout).
+        # that wears a back marker elsewhere: HDM05's T10 and RBAC the wrong way round throughout)
+        # and the handedness of pairs across a segment (zerowire's left wrist bar).
         # Only the names of the two are swapped, with their placements: the tracking is kept as
         # it is (fed into a calibration pass instead, the swap sent HDM05's next labeling 15 mm
         # worse elsewhere).
@@ -122,7 +124,13 @@ def track_stage(take: MarkerTake, model, body: BodyModel, layout: Layout, fitter
         swaps = side_relabeling(body, start_layout, layout, tracked, labeled, confident)
         for a, b in swaps:
             labeled[:, [a, b]] = labeled[:, [b, a]]
-        swaps += midline_relabeling(body, layout, tracked, labeled, confident)
+        midline = midline_relabeling(body, layout, tracked, labeled, confident)
+        for a, b in midline:
+            labeled[:, [a, b]] = labeled[:, [b, a]]
+        swaps += midline
+        swapped = {m for pair in swaps for m in pair}
+        swaps += [pair for pair in handedness_relabeling(body, start_layout, layout, tracked.betas, labeled, confident)
+                  if not swapped & set(pair)]
         if swaps:
             layout = swap_labels(tracked, layout, swaps)
             fitter = make_fitter(body, layout, opts)
