@@ -7,9 +7,11 @@ Runs in the bpy module (real Blender 5.0). The take is the shipped example (CMU 
 frames solved from its labels; ``--result`` takes a solve .npz instead) played forward and
 backward to the length asked for. It is retargeted onto a rig Rigify generates from its Basic
 Human metarig with ``blender.retarget.retarget_to_rig`` (reading the solve and the rig, body
-forward pass, rest alignment, contacts, one action by ``foreach_set``), then each stage is timed
-again on its own; the baseline, in the same run, is the solve's own bake of the same frames onto
-NoiseTail's SMPL armature (``bake.bake_motion``: 24 bones, the keys only).
+forward pass, rest alignment, hands and feet, contacts, one action by ``foreach_set``), then each
+stage is timed again on its own; the baseline, in the same run, is the solve's own bake of the same frames onto
+NoiseTail's SMPL armature (``bake.bake_motion``: 24 bones, the keys only). The core math is also
+timed without the proportion pass (``match_hands_feet=False``), to show what matching hands and
+feet costs.
 """
 
 import argparse
@@ -107,6 +109,9 @@ def main(argv=None) -> int:
     rig_motion = retarget_motion(plan, pose)
     math_s = time.perf_counter() - t0
     t0 = time.perf_counter()
+    retarget_motion(plan_retarget(retarget.rig_rest(rig), baked["mapping"], pose.rest), pose, match_hands_feet=False)
+    math_without_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
     bake.bake_bone_channels(rig, baked["frames"], rig_motion.bone_names, rig_motion.quaternions,
                             {baked["mapping"].bones["pelvis"]: rig_motion.root_location}, "bench keys only")
     keys_s = time.perf_counter() - t0
@@ -117,7 +122,8 @@ def main(argv=None) -> int:
     figures = {
         "frames": args.frames, "bones_keyed": len(rig_motion.bone_names), "fcurves": len(curves), "keys": keys,
         "retarget_total_s": round(total_s, 3),
-        "stages_s": {"body_forward": round(forward_s, 3), "alignment_and_contacts": round(math_s, 3),
+        "stages_s": {"body_forward": round(forward_s, 3), "alignment_hands_feet_contacts": round(math_s, 3),
+                     "alignment_contacts_without_hands_feet": round(math_without_s, 3),
                      "keys_foreach_set": round(keys_s, 3)},
         "frames_per_s": round(args.frames / total_s),
         "baseline_smpl_bake_s": round(smpl_s, 3),
@@ -127,7 +133,8 @@ def main(argv=None) -> int:
     }
     print(f"retarget onto Rigify: {args.frames} frames, {len(curves)} F-curves, {keys:,} keys in "
           f"{total_s:.2f} s ({figures['frames_per_s']:,} frames/s; body forward {forward_s:.2f} s, "
-          f"alignment + contacts {math_s:.2f} s, keys {keys_s:.2f} s)")
+          f"alignment + hands and feet + contacts {math_s:.2f} s (without hands and feet {math_without_s:.2f} s), "
+          f"keys {keys_s:.2f} s)")
     print(f"baseline, the solve's own bake of the same frames onto its SMPL armature (24 bones): {smpl_s:.2f} s "
           f"(retarget / baseline = {figures['ratio_to_baseline']})")
     if args.json:

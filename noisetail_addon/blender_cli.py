@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     retarget.add_argument("--target-scale", type=float, default=1.0,
                           help="scale the imported rig (e.g. 0.01 for a BVH in centimetres)")
     retarget.add_argument("--no-contacts", action="store_true", help="do not hold planted feet")
+    retarget.add_argument("--no-match-hands-feet", action="store_true",
+                          help="do not bring wrists and ankles onto the solve's (scaled by leg length) with arm and "
+                               "leg IK: bones only turn as the solve's do")
     retarget.add_argument("--preview", default=None, help="also a PNG: the solve beside the rig at three frames")
     retarget.add_argument("-o", "--output", required=True, help="output .blend (the solve and the animated rig)")
     return parser
@@ -97,6 +100,7 @@ def _retarget(args) -> int:
     try:
         summary = retarget_files(args.result, args.target, args.output, preset=args.preset, rig_name=args.rig,
                                  target_scale=args.target_scale, contacts=not args.no_contacts,
+                                 match_hands_feet=not args.no_match_hands_feet,
                                  preview=args.preview)
     except (MappingError, RigError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

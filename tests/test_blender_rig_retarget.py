@@ -5,10 +5,14 @@ FBX importer), and an A-pose rig.
 The take is the shipped example (CMU 01_01), frames 0:240 solved from its labels. For each rig,
 what Blender evaluates after the bake (world bone heads, frame by frame) is compared with
 - core's prediction (the bake is exact),
-- the solve's own joints scaled by the leg-length ratio (the pose means the same; rigs differ in
-  proportions and in where they put joint centres, so this is an aim, measured and bounded),
-- the solve's contacts: the rig's ankles must not slide where the solve's feet are planted.
-"""
+- the solve's own joints height-scaled: scaled by the leg-length ratio about the rig's origin, the
+  one scale the retarget uses for the root and for the proportion pass's targets
+  (``transfer.height_scaled``). Measured per group: the ends the proportion pass places (ankles,
+  wrists: on target wherever the limb can reach), the knees and elbows between (placed by the IK
+  at the rig's own bone lengths), the hips and shoulders (where the rig's pelvis and trunk put
+  them) and the neck and head (on the spine, moved by no pass); the same figures without the pass
+  (core's numbers, which the bake reproduces) show what it changed,
+- the solve's contacts: the rig's ankles must not slide where the solve's feet are planted."""
 
 from __future__ import annotations
 
@@ -34,6 +38,7 @@ DEFORM_TOLERANCE = 2e-3     # m: a Rigify deform bone's head vs the FK control i
 JOINT_AIM = 0.02            # m: the issue's aim for joints vs the height-scaled source
 SLIDE_AIM = 0.005           # m: the issue's aim for an ankle's slide per contact frame
 A_POSE_DEGREES = 45.0
+CLI_WRIST_FRAMES = range(500, 740, 24)  # scene frames of the second take (the action left assigned)
 BVH_SCALE = 0.01            # the ACCAD BVH is in centimetres
 # Joints compared with the source: the limbs, where every rig agrees on the anatomy (pelvis and
 # spine bones sit at different heights on each rig: Rigify's torso control is between the hips).
@@ -41,6 +46,17 @@ LIMB_BONES = tuple((f"{side}_{a}", f"{side}_{b}") for side in ("left", "right")
                    for a, b in (("hip", "knee"), ("knee", "ankle"), ("shoulder", "elbow"), ("elbow", "wrist")))
 LIMB_JOINTS = ("left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
                "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist")
+# ... in groups: what the proportion pass places, what its IK puts between, what the trunk carries
+# (with fixed bone lengths a rig with wider hips or a shorter trunk can never match those), and
+# what sits on the spine (moved by no pass).
+JOINT_GROUPS = {
+    "ends": ("left_ankle", "right_ankle", "left_wrist", "right_wrist"),
+    "knees_elbows": ("left_knee", "right_knee", "left_elbow", "right_elbow"),
+    "hips_shoulders": ("left_hip", "right_hip", "left_shoulder", "right_shoulder"),
+    "neck_head": ("neck", "head"),
+}
+LIMB_OF_END = {f"{side}_{end}": (f"{side}_{root}", f"{side}_{mid}", f"{side}_{end}")
+               for side in ("left", "right") for root, mid, end in (("hip", "knee", "ankle"), ("shoulder", "elbow", "wrist"))}
 
 
 @pytest.fixture(scope="module")
@@ -149,10 +165,21 @@ def evaluated_heads(rig, bone_names, frames):
     return out
 
 
-def check_rig(source, rig, expect_preset):
-    from noisetail_addon.blender.retarget import retarget_to_rig
+def mm(errors) -> dict:
+    errors = np.asarray(errors)
+    if not errors.size:
+        return {"mean": None, "max": None}
+    return {"mean": round(1000 * float(errors.mean()), 1), "max": round(1000 * float(errors.max()), 1)}
 
-    baked = retarget_to_rig(source, rig)
+
+def check_rig(source, rig, expect_preset):
+    from noisetail_addon.blender.retarget import retarget_to_rig, solve_of
+    from noisetail_addon.core.retarget import SourcePose, retarget_motion
+    from noisetail_addon.core.retarget.contacts import BLEND_SECONDS
+    from noisetail_addon.core.retarget.proportions import SOFT_REACH_START
+    from noisetail_addon.core.retarget.transfer import height_scaled
+
+    baked = retarget_to_rig(source, rig)  # the defaults: contacts kept, hands and feet matched
     mapping, motion = baked["mapping"], baked["motion"]
     assert mapping.name == expect_preset
     plan = motion.plan
@@ -162,57 +189,109 @@ def check_rig(source, rig, expect_preset):
     bake_error = np.abs(heads - np.swapaxes(motion.heads, 0, 1)[picks]).max()
     assert bake_error < BAKE_TOLERANCE, f"{rig.name}: evaluated bones differ from core by {bake_error:.4f} m"
 
-    # against the solve's joints, height-scaled about the rig's origin
-    from noisetail_addon.blender.retarget import solve_of
-    from noisetail_addon.core.retarget import SourcePose
-
+    # against the solve's joints (the frames the bake played), height-scaled about the rig's origin
     solve, body, _, _ = solve_of(source)
-    pose = SourcePose.from_body(body, solve.betas, solve.poses, solve.trans, solve.fps)
-    expected = plan.rig.origin + plan.scale * pose.joints[picks]
-    slots = [plan.slot(j) for j in LIMB_JOINTS if j in plan.joints]
-    joints = [SMPL_JOINT_NAMES.index(j) for j in LIMB_JOINTS if j in plan.joints]
-    error = np.linalg.norm(heads[:, slots] - expected[:, joints], axis=-1)
+    solved = solve.solved
+    pose = SourcePose.from_body(body, solve.betas, solve.poses[solved], solve.trans[solved], solve.fps)
+    expected = height_scaled(plan, pose.joints[picks])
+    # without the proportion pass: core's numbers (the bake reproduces core's, checked above)
+    without_motion = retarget_motion(plan, pose, match_hands_feet=False)
+    without = np.swapaxes(without_motion.heads, 0, 1)[picks]
+
+    def errors(positions, joints):
+        joints = [j for j in joints if j in plan.joints]
+        slots, index = [plan.slot(j) for j in joints], [SMPL_JOINT_NAMES.index(j) for j in joints]
+        return np.linalg.norm(positions[:, slots] - expected[:, index], axis=-1)
+
+    def joint(positions, name):
+        return positions[:, plan.slot(name)]
+
+    # Ends the limb can reach (its target no further than the soft reach's start of its length, or
+    # than the solve's own limb is stretched) and no contact holds: on target to the bake's precision.
+    # The others the soft reach eases (short of a target the limb would have to be straighter for).
+    blend_frames = int(round(BLEND_SECONDS * pose.fps))
+    held = {end: np.zeros(len(picks), bool) for end in JOINT_GROUPS["ends"]}
+    for side in ("left", "right"):
+        near_contact = np.convolve(motion.contacts[side].astype(float), np.ones(2 * blend_frames + 1), "same") > 0
+        held[f"{side}_ankle"] = near_contact[picks]
+    reach_error, eased_error, eased = [], [], []
+    for end, (root_joint, mid_joint, _) in LIMB_OF_END.items():
+        root, mid, tip = (joint(heads, j) for j in (root_joint, mid_joint, end))
+        length = np.linalg.norm(mid - root, axis=1) + np.linalg.norm(tip - mid, axis=1)
+        wanted = np.linalg.norm(expected[:, SMPL_JOINT_NAMES.index(end)] - root, axis=1) / length
+        s_root, s_mid, s_end = (pose.joints[picks, SMPL_JOINT_NAMES.index(j)] for j in (root_joint, mid_joint, end))
+        solve_stretch = np.linalg.norm(s_end - s_root, axis=1) / (np.linalg.norm(s_mid - s_root, axis=1)
+                                                                   + np.linalg.norm(s_end - s_mid, axis=1))
+        reachable = (wanted <= SOFT_REACH_START) | (wanted <= solve_stretch)
+        free = reachable & ~held[end]
+        reach_error.append(errors(heads, (end,))[free, 0])
+        eased_error.append(errors(heads, (end,))[~reachable, 0])
+        eased.append(~reachable)
+    reach_error, eased_error, eased = (np.concatenate(x) for x in (reach_error, eased_error, eased))
+
     # The pose, apart from proportions: each limb bone's direction against the solve's, as the
     # distance its far end would be off at the rig's bone length (a rig's limbs and shoulders are
     # longer or wider than the body's, which moves its joints even when every bone points right).
-    pose_error = []
-    for a, b in LIMB_BONES:
-        if a in plan.joints and b in plan.joints:
-            rig_bone = heads[:, plan.slot(b)] - heads[:, plan.slot(a)]
-            solve_bone = pose.joints[picks, SMPL_JOINT_NAMES.index(b)] - pose.joints[picks, SMPL_JOINT_NAMES.index(a)]
-            length = np.linalg.norm(rig_bone, axis=-1)
-            pose_error.append(np.linalg.norm(rig_bone - length[:, None] * solve_bone
-                                             / np.linalg.norm(solve_bone, axis=-1, keepdims=True), axis=-1))
-    pose_error = np.stack(pose_error, axis=1)
+    def pose_error(positions):
+        out = []
+        for a, b in LIMB_BONES:
+            if a in plan.joints and b in plan.joints:
+                rig_bone = joint(positions, b) - joint(positions, a)
+                solve_bone = pose.joints[picks, SMPL_JOINT_NAMES.index(b)] - pose.joints[picks, SMPL_JOINT_NAMES.index(a)]
+                length = np.linalg.norm(rig_bone, axis=-1)
+                out.append(np.linalg.norm(rig_bone - length[:, None] * solve_bone
+                                          / np.linalg.norm(solve_bone, axis=-1, keepdims=True), axis=-1))
+        return np.stack(out, axis=1)
 
-    # contacts: the rig's ankles on the solve's planted frames
-    slides = []
+    # contacts: the rig's ankles on the solve's planted frames, and how far the scaled solve's own
+    # ankle drifts there from where it stood on average (what holding the foot still must cost)
+    slides, planted_error, solve_drift = [], [], []
     for side in ("left", "right"):
         planted = motion.contacts[side]
+        index = SMPL_JOINT_NAMES.index(f"{side}_ankle")
         ankle = evaluated_heads(rig, [mapping.bones[f"{side}_ankle"]], baked["frames"][planted])[:, 0]
+        scaled = height_scaled(plan, pose.joints[planted, index])
+        planted_error.append(np.linalg.norm(ankle - scaled, axis=1))
         runs = np.split(np.arange(len(ankle)), np.flatnonzero(np.diff(np.flatnonzero(planted)) > 1) + 1)
         for run in runs:
             if len(run) > 1:
                 slides.append(np.linalg.norm(np.diff(ankle[run][:, [0, 2]], axis=0), axis=1))
+                solve_drift.append(np.linalg.norm(scaled[run][:, [0, 2]] - scaled[run][:, [0, 2]].mean(axis=0), axis=1))
     slide = np.concatenate(slides) if slides else np.zeros(0)
+    with_pose, without_pose = pose_error(heads), pose_error(without)
     figures = {"rig": rig.name, "preset": mapping.name, "bones": len(names), "scale": round(plan.scale, 3),
                "bake_error_mm": round(1000 * bake_error, 3),
-               "joint_error_mm": {"mean": round(1000 * error.mean(), 1), "max": round(1000 * error.max(), 1)},
-               "pose_error_mm": {"mean": round(1000 * pose_error.mean(), 1), "max": round(1000 * pose_error.max(), 1)},
+               "joint_error_mm": {"with": mm(errors(heads, LIMB_JOINTS)), "without": mm(errors(without, LIMB_JOINTS))},
+               **{f"{group}_mm": {"with": mm(errors(heads, joints)), "without": mm(errors(without, joints))}
+                  for group, joints in JOINT_GROUPS.items()},
+               "ends_by_joint_mm": {end: mm(errors(heads, (end,))) for end in JOINT_GROUPS["ends"]},
+               "reachable_ends_mm": mm(reach_error), "eased_ends_mm": mm(eased_error),
+               "eased_ends_share": round(float(eased.mean()), 3),
+               "planted_ankles_mm": mm(np.concatenate(planted_error)),
+               "solve_planted_drift_mm": mm(np.concatenate(solve_drift)),
+               "pose_error_mm": {"with": mm(with_pose), "without": mm(without_pose)},
                "contact_frames": int(sum(m.sum() for m in motion.contacts.values())),
-               "root_shift_mm_max": round(1000 * float(np.abs(motion.root_shift).max()), 1),
+               "root_shift_mm_max": {"with": round(1000 * float(np.abs(motion.root_shift).max()), 1),
+                                     "without": round(1000 * float(np.abs(without_motion.root_shift).max()), 1)},
                "slide_mm": {"mean": round(1000 * slide.mean(), 2) if len(slide) else 0.0,
                             "max": round(1000 * slide.max(), 2) if len(slide) else 0.0}}
     print(json.dumps(figures))
     assert figures["contact_frames"] > 0, "the example take stands still at its start: contacts expected"
     assert slide.max() <= SLIDE_AIM, figures
-    return baked, figures, heads, pose_error
+    # the pass: reachable free ends on target; the ends within the aim on average, and far nearer
+    # than the rotation transfer leaves them
+    assert len(reach_error) and reach_error.max() < BAKE_TOLERANCE, figures
+    ends_with, ends_without = errors(heads, JOINT_GROUPS["ends"]), errors(without, JOINT_GROUPS["ends"])
+    assert ends_with.mean() < JOINT_AIM and ends_with.mean() < 0.5 * ends_without.mean(), figures
+    # without the pass every limb bone points where the solve's does (the contact pass aside)
+    assert without_pose.mean() < JOINT_AIM, figures
+    return baked, figures, heads
 
 
 def test_rigify_generated_rig(solved):
     source = fresh_scene(solved)
     rig = rigify_rig()
-    baked, figures, heads, pose_error = check_rig(source, rig, "rigify")
+    baked, figures, heads = check_rig(source, rig, "rigify")
     assert all(rig.pose.bones[s["bone"]][s["property"]] == s["value"] for s in baked["mapping"].settings)
     # the deform bones follow the FK controls that were keyed
     mapping = baked["mapping"]
@@ -221,7 +300,6 @@ def test_rigify_generated_rig(solved):
     controls = evaluated_heads(rig, [mapping.bones[j] for j in joints], picks)
     deform = evaluated_heads(rig, [mapping.deform[j] for j in joints], picks)
     assert np.abs(controls - deform).max() < DEFORM_TOLERANCE
-    assert pose_error.mean() < JOINT_AIM, figures
     # a re-bake replaces the take's action
     action_name = baked["action"].name
     from noisetail_addon.blender.retarget import retarget_to_rig
@@ -233,11 +311,9 @@ def test_rigify_generated_rig(solved):
 
 def test_rigify_metarig_and_a_pose(solved):
     source = fresh_scene(solved)
-    _, figures, heads, pose_error = check_rig(source, metarig(), "rigify_metarig")
-    assert pose_error.mean() < JOINT_AIM, figures
+    _, figures, heads = check_rig(source, metarig(), "rigify_metarig")
     rig = a_pose_rig()
-    baked, a_figures, a_heads, a_pose_error = check_rig(source, rig, "rigify_metarig")
-    assert a_pose_error.mean() < JOINT_AIM, a_figures
+    baked, a_figures, a_heads = check_rig(source, rig, "rigify_metarig")
     # the A-pose rig plays the same pose as the T-pose metarig: its arms are lifted into the T
     assert np.abs(a_heads - heads).max() < BAKE_TOLERANCE * 5
 
@@ -245,15 +321,13 @@ def test_rigify_metarig_and_a_pose(solved):
 def test_bvh_rig(solved, shared_dir):
     path = shared_dir / "data" / "bvh-extra" / "accad_female1" / "Female1_A01_Stand.bvh"
     source = fresh_scene(solved)
-    _, figures, _, pose_error = check_rig(source, imported_rig(path), "auto")
-    assert pose_error.mean() < JOINT_AIM, figures
+    check_rig(source, imported_rig(path), "auto")
 
 
 def test_fbx_rig(solved, shared_dir):
     path = shared_dir / "data" / "bvh-extra" / "cmu_ojh6404_fbx" / "87_03_cmu.fbx"
     source = fresh_scene(solved)
-    _, figures, _, pose_error = check_rig(source, imported_rig(path), "auto")
-    assert pose_error.mean() < JOINT_AIM, figures
+    check_rig(source, imported_rig(path), "auto")
 
 
 def snapshot():
@@ -322,6 +396,17 @@ def test_cli_retarget_every_take_of_a_blend(solved, tmp_path):
     assert main(["retarget", str(tmp_path / "session.blend"), "--target", str(tmp_path / "character.blend"),
                  "--preset", "unreal", "-o", str(bad)]) == 1
     assert not bad.exists()
+    # --no-match-hands-feet: bones only turn as the solve's do, so the wrist lands elsewhere (the
+    # proportion pass moves Rigify's wrists by 69 mm on average on this take)
+    plain = tmp_path / "rotations_only.blend"
+    assert main(["retarget", str(tmp_path / "session.blend"), "--target", str(tmp_path / "character.blend"),
+                 "--preset", "rigify", "--no-match-hands-feet", "-o", str(plain)]) == 0
+    wrists = []
+    for path in (out, plain):
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+        rig = next(o for o in bpy.data.objects if o.type == "ARMATURE" and "torso" in o.data.bones)
+        wrists.append(evaluated_heads(rig, ["hand_fk.L"], CLI_WRIST_FRAMES)[:, 0])
+    assert np.linalg.norm(wrists[0] - wrists[1], axis=1).mean() > JOINT_AIM
 
 
 def test_panel_operators(solved, tmp_path):
@@ -340,7 +425,8 @@ def test_panel_operators(solved, tmp_path):
     assert out["retarget"] == ["FINISHED"] and out["action"] == f"example -> {out['rig']}"
     assert out["edited"] == "upper_arm_fk.L" and out["loaded_bone"] == "upper_arm_fk.L"
     assert "no bone for SMPL joint(s) left_elbow" in out["bad"] and out["unchanged"]
-    assert {"template_list:retarget_pairs", "prop:retarget_target", "operator:noisetail.retarget"} <= set(out["panel_calls"])
+    assert {"template_list:retarget_pairs", "prop:retarget_target", "prop:retarget_contacts",
+            "prop:retarget_match_hands_feet", "operator:noisetail.retarget"} <= set(out["panel_calls"])
 
 
 def child_operators(solved, tmp):

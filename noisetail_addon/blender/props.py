@@ -143,6 +143,10 @@ class NoiseTailSceneSettings(bpy.types.PropertyGroup):
     retarget_contacts: bpy.props.BoolProperty(
         name="Keep contacts", default=True,
         description="Feet planted in the solve stay planted on the rig (a root correction and leg IK over each contact)")
+    retarget_match_hands_feet: bpy.props.BoolProperty(
+        name="Match hands and feet", default=True,
+        description="Wrists and ankles go where the solve's are, scaled by the leg-length ratio (arm and leg IK, "
+                    "bending as the solve's elbows and knees); off: every bone only turns as the solve's does")
     retarget_all_takes: bpy.props.BoolProperty(
         name="Every take", default=False,
         description="Bake every solved take in the file onto the rig (one action each), not just the active one")

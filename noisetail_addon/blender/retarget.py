@@ -105,8 +105,10 @@ def _in_between_bones(rig: RigRest, plan) -> list[str]:
 
 
 def retarget_to_rig(source, target_obj, mapping: BoneMapping | None = None, *, contacts: bool = True,
-                    action_name: str | None = None):
-    """Bake ``source`` (a NoiseTail armature or a result .npz) onto ``target_obj``.
+                    match_hands_feet: bool = True, action_name: str | None = None):
+    """Bake ``source`` (a NoiseTail armature or a result .npz) onto ``target_obj``; ``contacts``
+    holds planted feet, ``match_hands_feet`` brings wrists and ankles onto the solve's, scaled
+    (``core.retarget.proportions``).
 
     Returns {"action", "motion" (core ``RigMotion``), "frames" (scene frames), "mapping"}.
     Raises MappingError / RigError before anything in the scene changes."""
@@ -129,7 +131,7 @@ def retarget_to_rig(source, target_obj, mapping: BoneMapping | None = None, *, c
     if missing_settings:
         raise MappingError(f"mapping '{mapping.name}' sets properties {target_obj.name} lacks: "
                            f"{', '.join(missing_settings)}")
-    rig_motion = retarget_motion(plan, pose, contacts=contacts)
+    rig_motion = retarget_motion(plan, pose, contacts=contacts, match_hands_feet=match_hands_feet)
     frames = (motion.frames[solved] + start_frame).astype(np.float64)
 
     # -- everything is checked: now the scene changes
@@ -237,7 +239,8 @@ def _pick_target(armatures, preset):
 
 
 def retarget_files(result_path, target_path, out_path, *, preset: str | None = None, rig_name: str | None = None,
-                   target_scale: float = 1.0, contacts: bool = True, preview: str | None = None) -> dict:
+                   target_scale: float = 1.0, contacts: bool = True, match_hands_feet: bool = True,
+                   preview: str | None = None) -> dict:
     """Headless: a solve (.blend from the solve, or a result .npz) and a rig file -> OUT.blend with
     the solve and the animated rig (every take of a .blend gets its own action); ``preview``: also
     a PNG of the first take on the rig (``preview_image``)."""
@@ -268,7 +271,7 @@ def retarget_files(result_path, target_path, out_path, *, preset: str | None = N
     target, mapping = _pick_target(_load_target(target_path, rig_name, target_scale), preset)
     rows = []
     for k, source in enumerate(sources):
-        baked = retarget_to_rig(source, target, mapping, contacts=contacts)
+        baked = retarget_to_rig(source, target, mapping, contacts=contacts, match_hands_feet=match_hands_feet)
         if preview and k == 0:
             preview_image(preview, source, target, baked)
         rows.append({"take": source.noisetail.take_name or source.name, "action": baked["action"].name,
@@ -429,7 +432,8 @@ class NOISETAIL_OT_retarget(bpy.types.Operator):
         started = time.perf_counter()
         try:
             mapping = scene_mapping(settings, target)
-            names = [retarget_to_rig(s, target, mapping, contacts=settings.retarget_contacts)["action"].name
+            names = [retarget_to_rig(s, target, mapping, contacts=settings.retarget_contacts,
+                                     match_hands_feet=settings.retarget_match_hands_feet)["action"].name
                      for s in sources]
         except (MappingError, RigError) as exc:
             self.report({"ERROR"}, f"NoiseTail: {exc}")
@@ -462,7 +466,8 @@ class NOISETAIL_PT_retarget(_NoiseTailPanel, bpy.types.Panel):
         row.operator(NOISETAIL_OT_retarget_save_preset.bl_idname, icon="FILE_TICK")
         row = layout.row(align=True)
         row.prop(settings, "retarget_contacts")
-        row.prop(settings, "retarget_all_takes")
+        row.prop(settings, "retarget_match_hands_feet")
+        layout.prop(settings, "retarget_all_takes")
         layout.operator(NOISETAIL_OT_retarget.bl_idname, icon="ARMATURE_DATA")
 
 

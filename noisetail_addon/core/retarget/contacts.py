@@ -4,17 +4,19 @@ A different leg length, a scaled root and other proportions make a rig's planted
 even where the solve's does not. Contacts are read from the solve (the ankle low and slow, see
 the thresholds below); over each contact the rig's ankle is held over one spot of the floor (where
 it stood on average; its height follows the solve): first by shifting the whole rig over the floor
-(a root correction: the mean pull of the planted feet), then by a two-bone leg IK for what is left
-(hip -> knee -> ankle, the knee kept in its bending plane), eased in and out over
+(a root correction: the mean pull of the planted feet), then by the two-bone leg IK of ``ik`` for
+what is left (hip -> knee -> ankle, the knee kept in its bending plane), eased in and out over
 ``BLEND_SECONDS`` so the leg does not pop. The foot keeps its world rotation, so the toes follow
-the solve.
+the solve. After the proportion pass (``proportions``), the feet already stand where the scaled
+solve's do, so this pass only takes out the solve's own slide over the contact: the contact wins.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .transfer import JOINT, LEG_CHAINS, RigMotion, SourcePose, forward_heads, source_hip_centre, swing_rotations
+from .ik import limb_pole_hints, turn_limb
+from .transfer import JOINT, LEG_CHAINS, RigMotion, SourcePose
 
 # A foot is planted where its ankle is within this height (metres) of the take's floor for that
 # ankle (a low percentile of its height over the take: robust to a few bad frames) ...
@@ -27,15 +29,9 @@ CONTACT_SPEED = 0.25
 MIN_CONTACT_SECONDS = 0.1
 # The IK eases in and out over this long (seconds) around a contact.
 BLEND_SECONDS = 0.1
-# The IK never stretches a leg beyond this share of its length (a locked knee has no bending plane).
-MAX_REACH = 0.9995
 # Only the floor-plane coordinates (core x, z) are held: holding the height too would make a nearly
 # straight standing leg fold its knee by centimetres for every millimetre the pelvis bobs.
 HORIZONTAL = np.array([0, 2])
-# Knees bend forward: the bending plane when the leg is straight (the source's facing, core +Z).
-FORWARD = np.array([0.0, 0.0, 1.0])
-# A pole shorter than this (metres) cannot define the bending plane.
-MIN_POLE = 1e-4
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -68,7 +64,10 @@ def _anchor_targets(ankle: np.ndarray, planted: np.ndarray, blend_frames: int) -
 
     Over a contact the rig's ankle is held over one spot of the floor, where it stood on average:
     the drift that proportions add goes, and a foot the solve keeps still stays still. Its height
-    is left to the solve."""
+    is left to the solve. Around a contact the foot moves as it does, offset by what the contact
+    moved it at its first (or last) frame, eased out: the correction the contact needs, not a pull
+    of the swinging foot onto the spot (with the feet matched that shifted the example take's rig by
+    up to 49 mm and left its ankle 6 cm off the solve's around a contact)."""
     frames = len(ankle)
     target = ankle.copy()
     weight = np.zeros(frames)
@@ -82,29 +81,9 @@ def _anchor_targets(ankle: np.ndarray, planted: np.ndarray, blend_frames: int) -
         span, gap = span[closer], gap[closer]
         distance[span] = gap
         weight[span] = 1.0 - gap / (blend_frames + 1)
-        target[span[:, None], HORIZONTAL] = spot[HORIZONTAL]
+        boundary = np.clip(span, start, stop - 1)  # the contact's frame nearest each (itself inside it)
+        target[span[:, None], HORIZONTAL] = (ankle[span] + spot - ankle[boundary])[:, HORIZONTAL]
     return target, weight
-
-
-def two_bone_ik(hip, knee, ankle, goal, pole_hint):
-    """New knee and ankle positions (F, 3) reaching ``goal`` with rigid thigh and shin, the knee
-    in the plane of the current knee (or ``pole_hint`` where the leg is straight)."""
-    thigh = np.linalg.norm(knee - hip, axis=1)
-    shin = np.linalg.norm(ankle - knee, axis=1)
-    reach = goal - hip
-    distance = np.linalg.norm(reach, axis=1)
-    distance = np.clip(distance, np.abs(thigh - shin) + MIN_POLE, MAX_REACH * (thigh + shin))
-    axis = reach / np.maximum(np.linalg.norm(reach, axis=1, keepdims=True), MIN_POLE)
-    pole = knee - hip
-    pole = pole - np.sum(pole * axis, axis=1, keepdims=True) * axis
-    hint = pole_hint - np.sum(pole_hint * axis, axis=1, keepdims=True) * axis
-    straight = np.linalg.norm(pole, axis=1) < MIN_POLE
-    pole[straight] = hint[straight]
-    pole /= np.maximum(np.linalg.norm(pole, axis=1, keepdims=True), MIN_POLE)
-    along = (thigh ** 2 - shin ** 2 + distance ** 2) / (2 * distance)  # law of cosines
-    height = np.sqrt(np.maximum(thigh ** 2 - along ** 2, 0.0))
-    new_knee = hip + along[:, None] * axis + height[:, None] * pole
-    return new_knee, hip + distance[:, None] * axis
 
 
 def plant_feet(motion: RigMotion, source: SourcePose) -> None:
@@ -116,7 +95,6 @@ def plant_feet(motion: RigMotion, source: SourcePose) -> None:
     plan = motion.plan
     motion.contacts = detect_contacts(source)
     blend_frames = int(round(BLEND_SECONDS * source.fps))
-    forward = source.rotations[:, JOINT["pelvis"]] @ FORWARD
     goals, weights = {}, {}
     for side, (_, _, ankle_name) in LEG_CHAINS.items():
         goals[side], weights[side] = _anchor_targets(motion.heads[plan.slot(ankle_name)], motion.contacts[side],
@@ -129,20 +107,13 @@ def plant_feet(motion: RigMotion, source: SourcePose) -> None:
     root_shift = np.zeros_like(pull)
     root_shift[:, HORIZONTAL] = (pull / np.maximum(sum(weights.values()), 1.0)[:, None])[:, HORIZONTAL]
     motion.root_shift = root_shift
-    hip_centre = source_hip_centre(source) + root_shift / plan.scale
-    motion.heads = forward_heads(plan, motion.world, hip_centre)
-    for side, (hip_name, knee_name, ankle_name) in LEG_CHAINS.items():
-        hip, knee, ankle = (plan.slot(n) for n in (hip_name, knee_name, ankle_name))
+    motion.place_heads(source)
+    for side, chain in LEG_CHAINS.items():
         frames = np.flatnonzero(weights[side] > 0)
         if not len(frames):
             continue
-        hip_at, knee_at, ankle_at = (motion.heads[s, frames] for s in (hip, knee, ankle))
+        ankle_at = motion.heads[plan.slot(chain[2]), frames]
         wanted = ankle_at + weights[side][frames, None] * (goals[side][frames] - ankle_at)
-        new_knee, new_ankle = two_bone_ik(hip_at, knee_at, ankle_at, wanted, forward[frames])
-        turn_thigh = swing_rotations(knee_at - hip_at, new_knee - hip_at)
-        shin_now = np.einsum("fij,fj->fi", turn_thigh, ankle_at - knee_at)
-        turn_shin = swing_rotations(shin_now, new_ankle - new_knee) @ turn_thigh
-        motion.world[hip, frames] = turn_thigh @ motion.world[hip, frames]
-        motion.world[knee, frames] = turn_shin @ motion.world[knee, frames]
+        turn_limb(motion, chain, frames, wanted, limb_pole_hints(source, f"{side}_leg")[frames])
     # the ankles' own rotations stay: only the heads below the thighs move
-    motion.heads = forward_heads(plan, motion.world, hip_centre)
+    motion.place_heads(source)

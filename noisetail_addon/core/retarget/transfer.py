@@ -17,6 +17,9 @@ never matter. For SMPL joint k played by bone b (rest axes ``Q_b``, head ``h_b``
    driving parent (the bone of the nearest mapped SMPL ancestor; rig bones in between stay at rest).
 4. **Root**: the rig's hip centre follows the source's, scaled by the ratio of leg lengths; the
    pelvis bone's head follows from its rotation.
+
+The passes after it (``proportions``: hands and feet onto the scaled solve; ``contacts``: planted
+feet held) turn limb bones in ``world`` and recompute the heads.
 """
 
 from __future__ import annotations
@@ -225,10 +228,17 @@ class RigMotion:
     root_location: np.ndarray = None  # (F, 3) pelvis bone location (armature units, bone axes)
     contacts: dict = field(default_factory=dict)  # side -> (F,) bool planted frames of the source
     root_shift: np.ndarray | None = None  # (F, 3) how far the contact pass moved the rig (m); None without it
+    matched_limbs: tuple[str, ...] = ()  # limbs the proportion pass brought onto the scaled solve (ik.LIMBS)
 
     @property
     def bone_names(self) -> list[str]:
         return [self.plan.rig.bone_names[b] for b in self.plan.bones]
+
+    def place_heads(self, source: "SourcePose") -> None:
+        """Recompute ``heads`` from ``world`` (after a pass turned bones), the root where the
+        contact pass shifted it."""
+        shift = 0.0 if self.root_shift is None else self.root_shift / self.plan.scale
+        self.heads = forward_heads(self.plan, self.world, source_hip_centre(source) + shift)
 
     def joint_positions(self) -> np.ndarray:
         """(F, 24, 3) rig joint positions in SMPL order (NaN for unmapped joints)."""
@@ -258,13 +268,20 @@ def source_hip_centre(source: SourcePose) -> np.ndarray:
     return 0.5 * (source.joints[:, JOINT["left_hip"]] + source.joints[:, JOINT["right_hip"]])
 
 
+def height_scaled(plan: RetargetPlan, points: np.ndarray) -> np.ndarray:
+    """Source points (..., 3) where the rig plays them: scaled by ``plan.scale`` (the ratio of leg
+    lengths, the root's scale) about the armature's origin. The one scale of the retarget: the root,
+    the proportion pass's hand and foot targets and the tests' comparison all use it."""
+    return plan.rig.origin + plan.scale * np.asarray(points)
+
+
 def forward_heads(plan: RetargetPlan, world: np.ndarray, source_hip_centre: np.ndarray) -> np.ndarray:
     """Heads (K, F, 3) of the mapped bones: the pelvis placed so that the rig's hip centre is the
     source's scaled by ``plan.scale`` (about the armature's origin), the rest rigidly down the tree."""
     pelvis = plan.slot("pelvis")
     heads = np.empty(world.shape[:2] + (3,))
     hips_offset = plan.rest_axes[pelvis].T @ (plan.rig_hip_centre - plan.rest_heads[pelvis])  # pelvis axes
-    heads[pelvis] = plan.rig.origin + plan.scale * source_hip_centre - world[pelvis] @ hips_offset
+    heads[pelvis] = height_scaled(plan, source_hip_centre) - world[pelvis] @ hips_offset
     for s in range(len(plan.joints)):
         p = plan.parents[s]
         if s != pelvis:  # every other mapped joint has a mapped SMPL ancestor (the pelvis at least)
@@ -290,13 +307,24 @@ def pose_channels(plan: RetargetPlan, world: np.ndarray, heads: np.ndarray) -> t
     return np.swapaxes(quats, 0, 1), location
 
 
-def retarget_motion(plan: RetargetPlan, source: SourcePose, contacts: bool = True) -> RigMotion:
-    """The take on the rig (see the module docstring); ``contacts`` keeps planted feet planted."""
+def retarget_motion(plan: RetargetPlan, source: SourcePose, contacts: bool = True,
+                    match_hands_feet: bool = True) -> RigMotion:
+    """The take on the rig (see the module docstring). ``match_hands_feet``: the proportion pass
+    (``proportions``) brings the ankles and wrists onto the solve's, height-scaled, by leg and arm
+    IK; ``contacts`` keeps planted feet planted. The legs are matched first, so the contact pass
+    holds feet that already stand where the scaled solve's do (on planted frames the contact
+    wins); the arms last, so the root correction does not carry the hands off their targets."""
     world, heads = pose_world(plan, source)
     motion = RigMotion(plan=plan, world=world, heads=heads)
+    if match_hands_feet:
+        from .proportions import ARMS, LEGS, match_hands_and_feet
+
+        match_hands_and_feet(motion, source, LEGS)
     if contacts:
         from .contacts import plant_feet
 
         plant_feet(motion, source)
+    if match_hands_feet:
+        match_hands_and_feet(motion, source, ARMS)
     motion.quaternions, motion.root_location = pose_channels(plan, motion.world, motion.heads)
     return motion
