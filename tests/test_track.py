@@ -337,3 +337,59 @@ def test_a_gap_between_seeds_is_decided_over_its_length(example):
     assert (rows == span).all(), rows  # the right pass keeps the whole gap
     assert (_decide_gap(tracker, passes, span, False, True, n) == span + n).all()  # the take's start: backward only
     assert (_decide_gap(tracker, passes, span, True, False, n) == span).all()
+
+
+def test_a_lower_leg_lost_while_the_frame_holds_is_found_among_the_points_left_over():
+    """A track that holds on the rest of the body can go on with a lower leg unassigned, the fitted
+    leg where the prior puts it and every later gate around it (HDM05 with the paper's corruption:
+    40 % of frames). The leg's points are still in the cloud: the search moves the leg's markers
+    onto them, the body follows and explains them; with the leg's points gone (only a ghost far
+    off) the frame keeps what it had."""
+    from noisetail_addon.core.solve.inputs import make_fitter
+    from noisetail_addon.core.track import Tracker
+    from noisetail_addon.core.track.frames import Frames
+    from noisetail_addon.core.track.limb_search import limb_groups, recover_lost_limbs
+
+    body = load_body()
+    layout = load_layout("cmu41", body)
+    take = read_take(EXAMPLE_C3D)
+    truth = match_markers(layout, take)
+    frame = 600
+    cloud = truth[frame][None].copy()  # point k is marker k
+    tracker = Tracker(make_fitter(body, layout, SolveOptions()))
+    leg = limb_groups(body, layout)["right_lower_leg"]
+    assert {layout.marker_labels[m] for m in leg} >= {"RSHN", "RANK", "RHEE", "RTOE", "RMT5"}
+    leg = np.concatenate([leg, [layout.marker_labels.index("RKNE")]])  # a thigh marker, lost with the leg
+    seen = np.flatnonzero(np.isfinite(cloud[0]).all(-1))
+    betas = np.zeros(body.num_betas)
+
+    def tracked_without_the_leg(points):
+        out = Frames(1, tracker.num_markers, tracker.num_landmarks, body.num_joints, "forward")
+        out.assign[0, seen] = seen
+        out.assign[0, leg] = -1
+        tracker.fit_assigned(points, out, np.arange(1), betas, None, tracker.seed_fit)
+        # the leg left where a wrong stretch put it: knee bent a quarter turn up and back
+        from noisetail_addon.core.rotations import axis_angle_to_matrix
+        rot = out.rot.copy()
+        rot[0, body.joint_index("right_knee")] = axis_angle_to_matrix(np.array([1.6, 0.0, 0.0]))
+        rot[0, body.joint_index("right_hip")] = axis_angle_to_matrix(np.array([-0.9, 0.0, 0.0]))
+        out.rot[:] = rot
+        out.body[:] = tracker.body_markers(betas, rot, out.trans)
+        tracker.fit_assigned(points, out, np.arange(1), betas, (rot, out.trans), tracker.track_fit)
+        return out
+
+    out = tracked_without_the_leg(cloud)
+    off = np.linalg.norm(out.body[0, leg] - cloud[0, leg], axis=-1)
+    assert np.nanmedian(off) > 0.12  # beyond every body gate: tracking alone would not find it
+    before = float(tracker.score(out)[0])
+    assert recover_lost_limbs(tracker, cloud, out, betas) == 1
+    assert (out.assign[0, leg] == leg).sum() >= len(leg) - 1
+    assert float(tracker.score(out)[0]) > before
+    # the leg's points gone, a ghost far off instead: nothing found, nothing changed
+    bare = cloud.copy()
+    bare[0, leg] = np.nan
+    bare[0, leg[0]] = cloud[0, seen].mean(0) + np.array([0.0, 1.5, 0.0])
+    out = tracked_without_the_leg(bare)
+    kept = out.assign.copy()
+    assert recover_lost_limbs(tracker, bare, out, betas) == 0
+    assert (out.assign == kept).all()

@@ -40,6 +40,7 @@ from .frames import (  # noqa: F401 - the states are part of this module's inter
     TRACK_BACKWARD, TRACK_FORWARD, TRACK_LABELS, TRACK_LOST, TRACK_REACQUIRED, TRACK_SEED, TRACK_STATES,
     TRACK_UNUSABLE, Frames,
 )
+from .limb_search import limb_groups, recover_lost_limbs
 from .seed import implausibility, lane_bounds, pose_energy, relabelings, seed_frames, seed_lanes
 
 
@@ -156,6 +157,7 @@ class Tracker:
         # seeds say which the network needs (seed_lanes).
         self.reacquire_relabelings = set(self.relabelings) - {"half_turn"}
         self.side_check = _side_check(fitter.fl.layout, rest[:self.num_markers])
+        self.limb_groups = limb_groups(fitter.fl.body, fitter.fl.layout)  # searched for where lost (limb_search)
 
     # ------------------------------------------------------------------ pieces
     def targets_from(self, points: np.ndarray, assign: np.ndarray) -> np.ndarray:
@@ -497,6 +499,7 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     local = np.arange(batch)
     tracker.associate_batch(predicted, gates, points_now, out, local)
     tracker.fit_assigned(points_now, out, local, betas, (state.rot, state.trans), tracker.track_fit)
+    recover_lost_limbs(tracker, points_now, out, betas)
     lost_mask = needs_network(tracker, out, typical)
     if may_reacquire is not None:
         lost_mask &= may_reacquire
