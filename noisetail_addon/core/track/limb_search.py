@@ -48,6 +48,11 @@ LIMB_MIN_MARKERS = 3
 # gates lose it); after the last, every marker is associated within its own body gate again.
 LIMB_SEARCH_GATES_M = (0.6, 0.3)
 LIMB_SEARCH_MARGIN = 1.0  # explained markers the found limb must add (as a relabeled seed must)
+# A limb is searched for once it has been lost this many frames running (this one and the tracks'
+# two before): a limb lost for a frame or two is found again by the tracking itself (and by the
+# other pass over the gap), where a search from so near can lock onto the points one marker down
+# the foot (HDM05 clean, searched on every lost frame: the left foot read shifted for 4 s).
+LIMB_LOST_FRAMES = 3
 
 
 def limb_groups(body, layout) -> dict[str, np.ndarray]:
@@ -83,14 +88,23 @@ def _associate_lost(assign: np.ndarray, body_markers: np.ndarray, cloud: np.ndar
     return took
 
 
-def recover_lost_limbs(tracker, points_now: np.ndarray, out, betas) -> int:
+def unobserved(observed: np.ndarray) -> np.ndarray:
+    """(B, M) a track's observed markers (B, M, 3; NaN unassigned) as an assignment: -1 unseen."""
+    return np.where(np.isfinite(observed).all(-1), 0, -1)
+
+
+def recover_lost_limbs(tracker, points_now: np.ndarray, out, betas, before=()) -> int:
     """Search the points left over for each frame's lost limbs (see the module text); ``out``
     (a ``Frames`` of B tracked frames, fitted) takes the search's body where it scores better.
-    Returns the number of frames changed."""
+    ``before``: the tracks' earlier frames' assignments ((B, M) each, -1 unassigned); a limb is
+    searched for only where it was lost in them too (``LIMB_LOST_FRAMES``). Returns the number of
+    frames changed."""
     groups = getattr(tracker, "limb_groups", None)
     if not groups:
         return 0
     lost = lost_limbs(groups, out.assign) & out.done[:, None]
+    for assign in tuple(before)[:LIMB_LOST_FRAMES - 1]:
+        lost &= lost_limbs(groups, assign)
     rows = np.flatnonzero(lost.any(1))
     if not len(rows):
         return 0
