@@ -15,6 +15,7 @@ from .linsolve import solve_spd
 from ..layouts.landmarks import LayoutLandmarks
 from ..rotations import matrix_to_axis_angle
 from .jacobians import LandmarkJacobian, update_local_rotations
+from .landmark_rows import merge_rows, row_where, take_rows
 
 
 @dataclass
@@ -111,15 +112,19 @@ def fit_poses(landmarks: LayoutLandmarks, targets: np.ndarray, betas=None, rot_l
         return result, diff, angles, cost
 
     everything = np.arange(batch)
-    cost = evaluate(everything, rot_local, trans)[3]
+    # The evaluation at each frame's current pose, for the frames still improving (``rows``):
+    # a step's trial evaluation where it was accepted, the one before where not.
+    rows = everything
+    result, diff, angles, cost = evaluate(everything, rot_local, trans)
     damping = np.full(batch, options.initial_damping)
     done = np.zeros(batch, dtype=bool)
     num_params = jac_fn.num_params
     eye = np.eye(num_params)
     iteration = 0
     for iteration in range(1, options.iterations + 1):
-        rows = np.flatnonzero(~done)  # frames still improving: converged ones cost nothing
-        result, diff, angles, _ = evaluate(rows, rot_local[rows], trans[rows])
+        keep = np.flatnonzero(~done[rows])  # frames still improving: converged ones cost nothing
+        if len(keep) < len(rows):
+            rows, result, diff, angles = rows[keep], take_rows(result, keep), diff[keep], angles[keep]
         count = len(rows)
         jac = jac_fn(result, betas[rows] if per_frame_betas else betas) * w[rows][..., None, None]
         jac = jac.reshape(count, 3 * num_landmarks, num_params)
@@ -140,8 +145,10 @@ def fit_poses(landmarks: LayoutLandmarks, targets: np.ndarray, betas=None, rot_l
         omega = step[:, :3 * num_joints].reshape(count, num_joints, 3)
         new_rot = update_local_rotations(body, rot_local[rows], result.body.rotations, omega)
         new_trans = trans[rows] + step[:, 3 * num_joints:]
-        new_cost = evaluate(rows, new_rot, new_trans)[3]
+        trial, trial_diff, trial_angles, new_cost = evaluate(rows, new_rot, new_trans)
         better = new_cost < cost[rows]
+        result, diff, angles = (merge_rows(result, trial, better), row_where(better, diff, trial_diff),
+                                row_where(better, angles, trial_angles))
         improvement = (cost[rows] - new_cost) / np.maximum(cost[rows], 1e-300)
         accepted = rows[better]
         rot_local[accepted], trans[accepted], cost[accepted] = new_rot[better], new_trans[better], new_cost[better]

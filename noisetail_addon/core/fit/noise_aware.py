@@ -41,6 +41,7 @@ from .rowstats import row_nanmedian
 from ..rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from ..layouts.landmarks import LayoutLandmarks
 from .frame_lm import rigid_align
+from .landmark_rows import merge_rows, row_where, take_rows
 from .jacobians import update_local_rotations
 from .prior import GaussianPosePrior, load_pose_prior
 from .robust import barron
@@ -108,6 +109,7 @@ class FrameFit:
     energy: np.ndarray  # (B,) objective at the solution
     iterations: int
     alpha: np.ndarray | None = None  # (B,) Barron's shape
+    landmarks: np.ndarray | None = None  # (B, L, 3) the fitted body's landmarks (its forward pass at the solution)
 
     @property
     def pose(self) -> np.ndarray:
@@ -120,7 +122,10 @@ class _State:
     trans: np.ndarray
     betas: np.ndarray  # (B, S)
     sigma: np.ndarray  # (B, L)
-    component: np.ndarray  # (B,) prior component
+    # (B,) prior component: the fitters leave it at zero and never read it, since every energy
+    # evaluation selects the max-mixture component at its own pose (``_Problem.evaluate``,
+    # ``energy_and_gradient``); selecting one for the state as well was work thrown away.
+    component: np.ndarray
     alpha: np.ndarray  # (B,)
 
     def take(self, rows) -> "_State":
@@ -199,7 +204,6 @@ class BodyFitter:
             rot, trans = np.array(init[0], dtype=np.float64), np.array(init[1], dtype=np.float64)
         state = _State(rot, trans, betas_arr, problem.sigma0.copy(), np.zeros(batch, dtype=np.int64),
                        np.full(batch, o.barron_alpha_init))
-        state.component = self.prior.select(self.prior.body_pose(matrix_to_axis_angle(state.rot)))
         iterations = 0
         if 1 in stages:
             free = {"pose", "trans"} | ({"shape"} if fit_shape else set())
@@ -207,7 +211,6 @@ class BodyFitter:
                                     iterations=o.stage1_iterations, options=o)
         if 2 in stages:
             free = {"pose"} | ({"trans"} if o.stage2_translation else set())
-            state.component = self.prior.select(self.prior.body_pose(matrix_to_axis_angle(state.rot)))
             iterations += self._run(problem, state, free, sigma_free=o.method == "noise_aware",
                                     alpha_free=o.method == "barron", iterations=o.stage2_iterations, options=o)
         return problem.finish(state, iterations)
@@ -228,7 +231,6 @@ class BodyFitter:
         state = _State(np.array(rot, dtype=np.float64), np.array(trans, dtype=np.float64),
                        np.zeros((batch, self.num_betas)), problem.sigma0.copy(), np.zeros(batch, dtype=np.int64),
                        np.full(batch, o.barron_alpha_init))
-        state.component = self.prior.select(self.prior.body_pose(matrix_to_axis_angle(state.rot)))
         self._shared_shape_lm(problem, state, o.stage1_iterations, o)
         if o.method == "noise_aware":
             # Stage 2 on these frames, then the shape again under the stage-2 sigmas (held fixed).
@@ -323,37 +325,25 @@ class _Evaluation:
     data: np.ndarray  # (n,) 0.5 sum W |r|^2 (or Barron's sum rho)
     total: np.ndarray  # (n,) data + priors (+ c sum log sigma for noise-aware)
     component: np.ndarray  # (n,) the prior component in use (max-mixture)
-
-
-def _take_result(result, idx):
-    body = result.body
-    return type(result)(result.landmarks[idx], result.markers[idx], result.joints[idx], result.normals[idx],
-                        type(body)(body.joints[idx], body.vertices[idx], body.vertex_ids, body.rotations[idx],
-                                   body.skinning[idx]))
+    prior_energy: np.ndarray  # (n,) lambda_z (|z|^2 + the component's cost): the pose prior's share of total
+    hand_energy: np.ndarray  # (n,) the hands' share of total
 
 
 def _take_evaluation(ev: _Evaluation, idx) -> _Evaluation:
-    return _Evaluation(_take_result(ev.result, idx), ev.residual[idx],
+    return _Evaluation(take_rows(ev.result, idx), ev.residual[idx],
                        None if ev.smooth_residual is None else ev.smooth_residual[idx], ev.angles[idx], ev.z[idx],
-                       ev.data[idx], ev.total[idx], ev.component[idx])
+                       ev.data[idx], ev.total[idx], ev.component[idx], ev.prior_energy[idx], ev.hand_energy[idx])
 
 
 def _merge_evaluation(old: _Evaluation, new: _Evaluation, use_new: np.ndarray) -> _Evaluation:
     """Row-wise: ``new`` where ``use_new`` else ``old`` (same rows)."""
     def pick(a, b):
-        if a is None:
-            return None
-        mask = use_new.reshape((-1,) + (1,) * (a.ndim - 1))
-        return np.where(mask, b, a)
-    ro, rn = old.result, new.result
-    bo, bn = ro.body, rn.body
-    body = type(bo)(pick(bo.joints, bn.joints), pick(bo.vertices, bn.vertices), bo.vertex_ids,
-                    pick(bo.rotations, bn.rotations), pick(bo.skinning, bn.skinning))
-    result = type(ro)(pick(ro.landmarks, rn.landmarks), pick(ro.markers, rn.markers), pick(ro.joints, rn.joints),
-                      pick(ro.normals, rn.normals), body)
-    return _Evaluation(result, pick(old.residual, new.residual), pick(old.smooth_residual, new.smooth_residual),
+        return row_where(use_new, a, b)
+    return _Evaluation(merge_rows(old.result, new.result, use_new), pick(old.residual, new.residual),
+                       pick(old.smooth_residual, new.smooth_residual),
                        pick(old.angles, new.angles), pick(old.z, new.z), pick(old.data, new.data),
-                       pick(old.total, new.total), pick(old.component, new.component))
+                       pick(old.total, new.total), pick(old.component, new.component),
+                       pick(old.prior_energy, new.prior_energy), pick(old.hand_energy, new.hand_energy))
 
 
 class _Problem:
@@ -382,6 +372,9 @@ class _Problem:
             self.groups = groups
         else:
             self.group_matrix = self.groups = None
+        # The last full evaluation of a stage-2 LM (taken for its sigma update) and the pose it was
+        # taken at: ``finish`` evaluates the same pose again and takes its forward pass from it.
+        self.settled: tuple[_Evaluation, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -------------------------------------------------------------- energy pieces
     def weights(self, state: _State, rows=None) -> np.ndarray:
@@ -418,17 +411,34 @@ class _Problem:
         state.sigma[rows] = np.where(active, sigma, np.nan)
 
     def evaluate(self, rows, state: _State, betas_override=None, rot=None, trans=None, betas=None,
-                 sigma=None, alpha=None) -> _Evaluation:
+                 sigma=None, alpha=None, same_pose: _Evaluation | None = None) -> _Evaluation:
+        """The energy of ``rows`` at the state (or at the given pose, shape, sigma, alpha).
+        ``same_pose``: an evaluation of the same rows at the same pose, translation and shape
+        (only sigma or alpha differ): its forward pass, residuals and prior terms are taken as
+        they are (the same inputs would give the same numbers) and only the energy is summed
+        again, term by term in the same order."""
         f, o = self.f, self.o
-        rot = state.rot[rows] if rot is None else rot
-        trans = state.trans[rows] if trans is None else trans
-        if betas_override is not None:
-            betas_arg = betas_override
-        else:
+        if betas_override is None:
             betas = state.betas[rows] if betas is None else betas
-            betas_arg = f._betas_arg(betas)
-        result = f.fl.compute(betas_arg, rot, trans)
-        residual = np.where(self.visible[rows][..., None], result.landmarks - self.filled[rows], 0.0)
+        if same_pose is None:
+            rot = state.rot[rows] if rot is None else rot
+            trans = state.trans[rows] if trans is None else trans
+            betas_arg = betas_override if betas_override is not None else f._betas_arg(betas)
+            result = f.fl.compute(betas_arg, rot, trans)
+            residual = np.where(self.visible[rows][..., None], result.landmarks - self.filled[rows], 0.0)
+            angles = matrix_to_axis_angle(rot)
+            theta = f.prior.body_pose(angles)
+            component = f.prior.select(theta)  # max-mixture: the best component at this pose
+            z = f.prior.residual(theta, component)
+            prior_energy = o.prior_weight * ((z ** 2).sum(-1) + 2 * f.prior.component_cost[component])
+            hand_energy = o.hand_weight * (angles[:, f.hand_joints] ** 2).sum((1, 2))
+            smooth = None
+            if self.previous is not None and o.smooth_weight > 0:
+                smooth = result.landmarks - self.previous[rows]
+        else:
+            result, residual, angles, z, component = (same_pose.result, same_pose.residual, same_pose.angles,
+                                                      same_pose.z, same_pose.component)
+            prior_energy, hand_energy, smooth = same_pose.prior_energy, same_pose.hand_energy, same_pose.smooth_residual
         sigma = state.sigma[rows] if sigma is None else sigma
         active = self.active[rows]
         squared = (residual ** 2).sum(-1)
@@ -440,20 +450,12 @@ class _Problem:
             data = 0.5 * (w * squared).sum(-1)
             if o.method == "noise_aware":
                 data = data + o.sigma_log_weight * np.where(active, np.log(np.where(active, sigma, 1.0)), 0.0).sum(-1)
-        angles = matrix_to_axis_angle(rot)
-        theta = f.prior.body_pose(angles)
-        component = f.prior.select(theta)  # max-mixture: the best component at this pose
-        z = f.prior.residual(theta, component)
-        total = (data + o.prior_weight * ((z ** 2).sum(-1) + 2 * f.prior.component_cost[component])
-                 + o.hand_weight * (angles[:, f.hand_joints] ** 2).sum((1, 2)))
-        smooth = None
-        if self.previous is not None and o.smooth_weight > 0:
-            smooth = result.landmarks - self.previous[rows]
+        total = data + prior_energy + hand_energy
+        if smooth is not None:
             total = total + 0.5 * self.smooth_w * (smooth ** 2).sum((1, 2))
         if betas_override is None and self.shape_in_energy:
-            b = state.betas[rows] if betas is None else betas
-            total = total + o.shape_weight * (b ** 2).sum(-1)
-        return _Evaluation(result, residual, smooth, angles, z, data, total, component)
+            total = total + o.shape_weight * (betas ** 2).sum(-1)
+        return _Evaluation(result, residual, smooth, angles, z, data, total, component, prior_energy, hand_energy)
 
     def rescore(self, rows, state: _State, ev: _Evaluation):
         """Recompute ``ev``'s energy after a change of sigma (no forward pass)."""
@@ -515,8 +517,15 @@ class _Problem:
         lam_d = lam_d.reshape(n, npj, npj, 3, 3).transpose(0, 2, 3, 1, 4).reshape(n, npj, 3, 3 * npj)  # [i, c, (j a)]
         h_prior = lam * np.matmul(np.swapaxes(chain, -1, -2), lam_d)  # (n, P(i), 3(e), 3P)
         idx = (3 * pj[:, None] + np.arange(3)[None]).reshape(-1)
-        gradient[:, idx] += g_prior.reshape(n, -1)
-        hessian[:, idx[:, None], idx[None, :]] += h_prior.reshape(n, 3 * npj, 3 * npj)
+        if np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+            # The prior's joints are one run (SMPL's body joints 1-21): the same additions on a
+            # block of the arrays, without gathering and scattering it through an index grid.
+            block = slice(int(idx[0]), int(idx[0]) + len(idx))
+            gradient[:, block] += g_prior.reshape(n, -1)
+            hessian[:, block, block] += h_prior.reshape(n, 3 * npj, 3 * npj)
+        else:
+            gradient[:, idx] += g_prior.reshape(n, -1)
+            hessian[:, idx[:, None], idx[None, :]] += h_prior.reshape(n, 3 * npj, 3 * npj)
         hj = f.hand_joints
         if len(hj):
             chain_h = self._prior_chain(ev, hj)
@@ -531,6 +540,9 @@ class _Problem:
             gradient[:, sb] += 2 * o.shape_weight * state.betas[rows]
             hessian[:, sb, sb] += 2 * o.shape_weight * np.eye(f.num_betas)
         cols = self._columns(free)
+        # Gathered even where every parameter is free: the gather lays the batch innermost in
+        # memory, and the sums over frames downstream (the shared shape's Schur complement) add
+        # in the order that layout gives.
         return hessian[:, cols[:, None], cols[None, :]], gradient[:, cols]
 
     def _apply(self, rows, state: _State, ev: _Evaluation, step: np.ndarray, free):
@@ -591,6 +603,8 @@ class _Problem:
         if sigma_free:
             ev = self.evaluate(everything, state)
             self.update_sigma(state, ev.residual, everything)
+            if not self.shape_in_energy:  # finish's energy has no shape term
+                self.settled = (ev, state.rot.copy(), state.trans.copy(), state.betas.copy())
         self.shape_in_energy = False
         return iteration
 
@@ -748,8 +762,17 @@ class _Problem:
         o = self.o
         everything = np.arange(len(state.rot))
         alpha = state.alpha.copy() if o.method == "barron" else None
-        ev = self.evaluate(everything, state, alpha=alpha)
+        ev = self.evaluate(everything, state, alpha=alpha, same_pose=self._settled_at(state))
         residuals = np.where(self.visible, np.linalg.norm(ev.result.landmarks - self.filled, axis=-1), np.nan)
         sigma = np.where(self.active, state.sigma, np.nan)
         return FrameFit(state.rot.copy(), state.trans.copy(), state.betas.copy(), sigma, residuals, ev.total,
-                        iterations, alpha)
+                        iterations, alpha, ev.result.landmarks)
+
+    def _settled_at(self, state: _State) -> _Evaluation | None:
+        """The last stage-2 LM's full evaluation if ``state`` is still at its pose, else None."""
+        if self.settled is None:
+            return None
+        ev, rot, trans, betas = self.settled
+        same = (np.array_equal(rot, state.rot) and np.array_equal(trans, state.trans)
+                and np.array_equal(betas, state.betas))
+        return ev if same else None

@@ -196,7 +196,9 @@ class Tracker:
                                       options=options, sigma_seed=None if sigma_seed is None else sigma_seed[sl],
                                       stages=_stages(options))
             frames.rot[rows], frames.trans[rows], frames.sigma[rows] = fit.rot_local, fit.trans, fit.sigma
-            frames.body[rows] = self.body_markers(betas, fit.rot_local, fit.trans)
+            # The fit's own forward pass at its solution: what body_markers(betas, rot, trans) computes
+            # again for the same shape (the fit holds ``betas`` fixed), pose and translation.
+            frames.body[rows] = fit.landmarks[:, :self.num_markers]
             assigned = frames.assign[rows] >= 0
             marker_residual = fit.residuals[:, :self.num_markers]
             frames.marker_residual[rows] = np.where(assigned, marker_residual, np.nan)
