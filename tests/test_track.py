@@ -383,10 +383,10 @@ def test_a_lower_leg_lost_while_the_frame_holds_is_found_among_the_points_left_o
     assert np.nanmedian(off) > 0.12  # beyond every body gate: tracking alone would not find it
     before = float(tracker.score(out)[0])
     # the leg seen in the frame before: the tracking finds it again by itself, no search
-    seen_before = out.assign.copy()
-    seen_before[0, leg] = leg
-    assert recover_lost_limbs(tracker, cloud, out, betas, (out.assign, seen_before)) == 0
-    lost_before = out.assign.copy()
+    seen_before = out.assign >= 0
+    seen_before[0, leg] = True
+    assert recover_lost_limbs(tracker, cloud, out, betas, (out.assign >= 0, seen_before)) == 0
+    lost_before = out.assign >= 0
     assert recover_lost_limbs(tracker, cloud, out, betas, (lost_before, lost_before)) == 1
     assert (out.assign[0, leg] == leg).sum() >= len(leg) - 1
     assert float(tracker.score(out)[0]) > before

@@ -64,11 +64,12 @@ def limb_groups(body, layout) -> dict[str, np.ndarray]:
     return {limb: markers for limb, markers in groups.items() if len(markers) >= LIMB_MIN_MARKERS}
 
 
-def lost_limbs(groups: dict[str, np.ndarray], assign: np.ndarray) -> np.ndarray:
-    """(B, G) bool: each limb of ``groups`` lost in each of B frames (``LIMB_LOST_ASSIGNED``)."""
+def lost_limbs(groups: dict[str, np.ndarray], assigned: np.ndarray) -> np.ndarray:
+    """(B, G) bool: each limb of ``groups`` lost in each of B frames whose markers ``assigned``
+    (B, M) bool (``LIMB_LOST_ASSIGNED``)."""
     if not groups:
-        return np.zeros((len(assign), 0), dtype=bool)
-    return np.stack([(assign[:, markers] >= 0).sum(1) <= LIMB_LOST_ASSIGNED for markers in groups.values()], axis=1)
+        return np.zeros((len(assigned), 0), dtype=bool)
+    return np.stack([assigned[:, markers].sum(1) <= LIMB_LOST_ASSIGNED for markers in groups.values()], axis=1)
 
 
 def _associate_lost(assign: np.ndarray, body_markers: np.ndarray, cloud: np.ndarray, lost_groups, gate: float) -> bool:
@@ -88,23 +89,18 @@ def _associate_lost(assign: np.ndarray, body_markers: np.ndarray, cloud: np.ndar
     return took
 
 
-def unobserved(observed: np.ndarray) -> np.ndarray:
-    """(B, M) a track's observed markers (B, M, 3; NaN unassigned) as an assignment: -1 unseen."""
-    return np.where(np.isfinite(observed).all(-1), 0, -1)
-
-
 def recover_lost_limbs(tracker, points_now: np.ndarray, out, betas, before=()) -> int:
     """Search the points left over for each frame's lost limbs (see the module text); ``out``
     (a ``Frames`` of B tracked frames, fitted) takes the search's body where it scores better.
-    ``before``: the tracks' earlier frames' assignments ((B, M) each, -1 unassigned); a limb is
+    ``before``: which markers the tracks' earlier frames assigned ((B, M) bool each); a limb is
     searched for only where it was lost in them too (``LIMB_LOST_FRAMES``). Returns the number of
     frames changed."""
     groups = getattr(tracker, "limb_groups", None)
     if not groups:
         return 0
-    lost = lost_limbs(groups, out.assign) & out.done[:, None]
-    for assign in tuple(before)[:LIMB_LOST_FRAMES - 1]:
-        lost &= lost_limbs(groups, assign)
+    lost = lost_limbs(groups, out.assign >= 0) & out.done[:, None]
+    for assigned in tuple(before)[:LIMB_LOST_FRAMES - 1]:
+        lost &= lost_limbs(groups, assigned)
     rows = np.flatnonzero(lost.any(1))
     if not len(rows):
         return 0

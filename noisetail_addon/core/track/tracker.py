@@ -40,7 +40,7 @@ from .frames import (  # noqa: F401 - the states are part of this module's inter
     TRACK_BACKWARD, TRACK_FORWARD, TRACK_LABELS, TRACK_LOST, TRACK_REACQUIRED, TRACK_SEED, TRACK_STATES,
     TRACK_UNUSABLE, Frames,
 )
-from .limb_search import limb_groups, recover_lost_limbs, unobserved
+from .limb_search import limb_groups, recover_lost_limbs
 from .seed import implausibility, lane_bounds, pose_energy, relabelings, seed_frames, seed_lanes
 
 
@@ -501,7 +501,9 @@ def _step(tracker: Tracker, points_now: np.ndarray, state: TrackState, betas, ty
     local = np.arange(batch)
     tracker.associate_batch(predicted, gates, points_now, out, local)
     tracker.fit_assigned(points_now, out, local, betas, (state.rot, state.trans), tracker.track_fit)
-    recover_lost_limbs(tracker, points_now, out, betas, (unobserved(state.observed), unobserved(state.observed_before)))
+    # the markers the track assigned in its two frames before (observed: NaN where unassigned)
+    seen_before = tuple(np.isfinite(observed).all(-1) for observed in (state.observed, state.observed_before))
+    recover_lost_limbs(tracker, points_now, out, betas, seen_before)
     lost_mask = needs_network(tracker, out, typical)
     if may_reacquire is not None:
         lost_mask &= may_reacquire
